@@ -1,0 +1,153 @@
+"""DisasterSim as a Gymnasium environment."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from disastervc.common.sim.core import EpisodeMetrics, SimCore, SlotResult
+from disastervc.common.sim.scene import Scene, load_scene
+
+DEFAULT_SCENE = "city-earthquake"
+
+
+def observation_space_for(core: SimCore) -> spaces.Box:
+    # channel 0 peaks at an obstacle cube holding every UV; channel 1 at every PoI and UV in one cube
+    high = float(max(0.5 + core.n_uvs, core.n_pois + core.n_uvs))
+    return spaces.Box(low=0.0, high=high, shape=core.observation.shape, dtype=np.float32)
+
+
+def action_space_for(core: SimCore) -> spaces.MultiDiscrete:
+    p = core.params
+    return spaces.MultiDiscrete(np.array([p.n_polar, p.n_azimuth, p.n_distance] * core.n_uvs, dtype=np.int64))
+
+
+def info_from(core: SimCore, metrics: EpisodeMetrics, row: int, slot: SlotResult | None) -> dict[str, Any]:
+    """The ``info`` dict of env ``row``: running metrics, per-UV energy and, after a step, eq 9's terms."""
+    info: dict[str, Any] = {
+        "zeta": float(metrics.zeta[row]),
+        "sigma": float(metrics.sigma[row]),
+        "kappa": float(metrics.kappa[row]),
+        "xi": float(metrics.xi[row]),
+        "energy_kj": float(metrics.energy_kj[row]),
+        "collected_mbit": float(metrics.collected_mbit[row]),
+        "dropped_mbit": float(metrics.dropped_mbit[row]),
+        "uv_energy_used_kj": core.uv_energy_used_kj[row].copy(),
+        "uv_energy_remaining_kj": core.uv_energy_kj[row].copy(),
+        "uv_position_m": core.uv_position_m[row].copy(),
+        "slot": int(core.slot[row]),
+    }
+    if slot is not None:
+        info.update({
+            "reward_efficiency": float(slot.reward_efficiency[row]),
+            "reward_penalty": float(slot.reward_penalty[row]),
+            "uv_collected_mbit": slot.collected_mbit[row].copy(),
+            "uv_dropped_mbit": slot.dropped_mbit[row].copy(),
+            "uv_slot_energy_kj": slot.energy_kj[row].copy(),
+            "uv_blocked": slot.blocked[row].copy(),
+            "uv_newly_depleted": slot.newly_depleted[row].copy(),
+        })
+    return info
+
+
+class DisasterSimEnv(gym.Env):
+    """UVs collecting data from PoIs in a 3D disaster workzone (section 3 of the DRL-DisasterVC(3D) paper).
+
+    ## Description
+    U unmanned vehicles start in a workzone with obstacles (standing and collapsed buildings, ruins)
+    and P PoIs holding data. Each of T slots of tau seconds a UV first moves in a straight line (tau_m =
+    l / speed), then collects for tau_c = tau - tau_m from its ``n_serviced`` nearest PoIs that still
+    hold data, round robin (eq 3), over the LoS/NLoS channel of eq 2. It spends beta1 kJ per metre and
+    beta2 kJ per second of collection (section 3.1.3) from an energy budget e0.
+
+    ## Action space
+    ``MultiDiscrete([n_polar, n_azimuth, n_distance] * U)``, UV-major: per UV a polar index (angle
+    linspace(0, pi, n_polar), 0 = straight up), an azimuth index (-pi + 2 pi k / n_azimuth, 0 along +x,
+    pi/2 along +y) and a distance index (linspace(0, l_max_m, n_distance), 0 hovers). Defaults 5 x 8 x 5
+    with l_max_m = 100 m.
+
+    ## Observation space
+    ``Box(0, high, (2, Z, X, Y), float32)``: 20 m cubes, (2, 10, 50, 50) for the 1000 x 1000 x 200 m
+    workzone. Channel 0: obstacles 0.5, plus 1.0 per UV in the cube. Channel 1: UV remaining energy /
+    e0 at the UV's cube, plus PoI remaining data / initial data, summed per cube. See
+    :mod:`disastervc.common.sim.observation`.
+
+    ## Rewards
+    Eq 9: r_t = (1/U sum_u d_t^u / e_t^u * (1 - d_t-^u / (d_t^u + d_t-^u))) * kappa_t - rho_t, with data
+    in Mbit, energy in kJ, kappa_t the running Jain index (eq 6) and rho_t = ``penalty`` times the
+    number of refused moves and newly depleted UVs. A UV that spent no energy or moved no data adds 0.
+    Both terms are in ``info`` (``reward_efficiency``, ``reward_penalty``). No scaling or clipping.
+
+    ## Starting state
+    Every UV at its scene start position with e0 kJ, every PoI full. The dynamics have no randomness,
+    so every seed gives the same episode; ``seed`` still seeds ``self.np_random`` for wrappers.
+
+    ## Episode end
+    ``terminated`` when every UV is depleted (nothing more can happen: a true end); ``truncated`` when T
+    slots have passed (the task deadline is not part of the observation, so learners should bootstrap).
+
+    ## Info
+    Every step: ``zeta``, ``sigma``, ``kappa``, ``xi`` (eqs 4-7, running), ``energy_kj``,
+    ``collected_mbit``, ``dropped_mbit``, per-UV ``uv_energy_used_kj`` / ``uv_energy_remaining_kj`` /
+    ``uv_position_m``, ``slot``, and after a step the reward terms and per-UV slot quantities. On the
+    final step the running values are the final ones.
+
+    ## Arguments
+    ``gymnasium.make("disastervc/DisasterSim-v0", scene="city-earthquake", **params)``: ``scene`` is a
+    bundled scene name, a path to a scene file, or a :class:`Scene`; every other keyword is a field of
+    :class:`~disastervc.common.sim.params.SimParams` and overrides the scene's ``params``.
+
+    ## Version history
+    v0: the paper's model as specified in the project's DisasterSim issue.
+    """
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+
+    def __init__(self, scene: str | Path | Scene = DEFAULT_SCENE, render_mode: str | None = None,
+                 **params: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.scene = load_scene(scene)
+        self.params = self.scene.sim_params(**params)
+        self.render_mode = render_mode
+        self._core = SimCore(self.scene, self.params, n_envs=1)
+        self.observation_space = observation_space_for(self._core)
+        self.action_space = action_space_for(self._core)
+        self._obs = np.zeros((1, *self._core.observation.shape), dtype=np.float32)
+        self.trajectory_m: list[np.ndarray] = []
+
+    @property
+    def core(self) -> SimCore:
+        return self._core
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        self._core.reset(np.ones(1, dtype=bool))
+        self.trajectory_m = [self._core.uv_position_m[0].copy()]
+        return self._observe(), info_from(self._core, self._core.metrics(), 0, None)
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        triples = np.asarray(action, dtype=np.int64).reshape(1, self._core.n_uvs, 3)
+        if not self.action_space.contains(triples.reshape(-1)):
+            raise ValueError(f"action {np.asarray(action).tolist()} is outside {self.action_space}")
+        slot = self._core.step(triples)
+        self.trajectory_m.append(self._core.uv_position_m[0].copy())
+        info = info_from(self._core, self._core.metrics(), 0, slot)
+        return (self._observe(), float(slot.reward[0]), bool(slot.terminated[0]), bool(slot.truncated[0]),
+                info)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        from disastervc.common.sim.render import top_view_rgb
+
+        return top_view_rgb(self.scene, np.asarray(self.trajectory_m), self._core.poi_collected_mbit[0])
+
+    def _observe(self) -> np.ndarray:
+        self._core.write_observation(self._obs)
+        return self._obs[0].copy()

@@ -1,0 +1,1 @@
+"""One package per process a person can start (actor, replay, learner, coordinator, evaluator, tools)."""
