@@ -156,7 +156,7 @@ def test_two_uvs_sharing_a_poi_never_take_more_than_it_holds():
     assert reward == pytest.approx((10.0 / 0.5 + 0.0) / 2)
 
 
-def test_truncation_after_T_slots():
+def test_truncation_after_t_slots():
     env = DisasterSimEnv(make_scene([((300, 300, 0), 10.0)], [(500, 500, 100)], T=3))
     env.reset(seed=0)
     ends = [env.step(HOVER)[2:4] for _ in range(3)]

@@ -8,9 +8,11 @@ Importing this package registers ``disastervc/DisasterSim-v0`` with Gymnasium::
 
 from gymnasium.envs.registration import register, registry
 
+from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.sim.core import EpisodeMetrics, SimCore, SlotResult
 from disastervc.common.sim.env import DEFAULT_SCENE, DisasterSimEnv
 from disastervc.common.sim.params import SimParams
+from disastervc.common.sim.pettingzoo_env import parallel_env
 from disastervc.common.sim.scene import Scene, SceneError, bundled_scene_names, load_scene
 
 ENV_ID = "disastervc/DisasterSim-v0"
@@ -22,3 +24,4 @@ __all__ = [
     "DEFAULT_SCENE", "ENV_ID", "DisasterSimEnv", "EpisodeMetrics", "Scene", "SceneError", "SimCore", "SimParams",
     "SlotResult", "bundled_scene_names", "load_scene",
 ]
+__all__ += ["BatchedDisasterSim", "parallel_env"]

@@ -1,0 +1,1 @@
+"""``dvc-scene``: generate, draw and check DisasterSim scene files (see :mod:`.cli`)."""
