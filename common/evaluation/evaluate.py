@@ -1,0 +1,152 @@
+"""Evaluation protocol of section 6.2: run a policy for whole episodes (T slots) N times (50 in the
+paper) and report the mean of the four metrics of eqs 4-7 and the energy used.
+
+Every number comes from the env's own ``info`` after the last step, so planners and learned policies
+are scored by one implementation. Episode ``i`` uses seed ``seed + i`` for both the env and the policy.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+from tqdm import tqdm
+
+from disastervc.common.sim.env import DisasterSimEnv
+from disastervc.common.sim.params import SimParams
+from disastervc.common.sim.scene import Scene
+
+METRIC_NAMES = ("zeta", "sigma", "kappa", "xi", "energy_kj")
+"""Eqs 4, 5, 6, 7 and e_T (total energy of all UVs, kJ), in report order."""
+DEFAULT_EPISODES = 50
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """What :func:`evaluate` drives.
+
+    ``reset`` is called before every episode with the scene, the episode's parameters and its seed.
+    ``act`` returns the env action, (U * 3,) integers, UV-major (polar, azimuth, distance) per UV. It
+    may read the exact simulator state through ``env.core``: the planners are model-based baselines
+    for which PoIs "are known as a prior" (section 3.1).
+    """
+
+    def reset(self, scene: Scene, params: SimParams, seed: int) -> None: ...
+
+    def act(self, obs: np.ndarray, env: DisasterSimEnv) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    """Final metrics of one episode (the env's last ``info``) and, if kept, its trajectory."""
+
+    seed: int
+    zeta: float
+    sigma: float
+    kappa: float
+    xi: float
+    energy_kj: float
+    collected_mbit: float
+    dropped_mbit: float
+    slots: int
+    episode_return: float
+    refused_moves: int
+    trajectory_m: np.ndarray | None = field(default=None, repr=False)
+    """(slots + 1, U, 3) UV positions from the start, when requested."""
+    poi_collected_mbit: np.ndarray | None = field(default=None, repr=False)
+    """(P,) data collected from each PoI by the end, when the trajectory is kept."""
+
+    def to_json_dict(self) -> dict[str, Any]:
+        return {"seed": self.seed, **{name: getattr(self, name) for name in METRIC_NAMES},
+                "collected_mbit": self.collected_mbit, "dropped_mbit": self.dropped_mbit,
+                "slots": self.slots, "return": self.episode_return, "refused_moves": self.refused_moves}
+
+
+@dataclass(frozen=True)
+class MetricSummary:
+    mean: float
+    std: float
+    """Population standard deviation (ddof 0) over the episodes: defined for a single episode too."""
+
+    @classmethod
+    def of(cls, values: list[float]) -> MetricSummary:
+        array = np.asarray(values, dtype=np.float64)
+        return cls(mean=float(array.mean()), std=float(array.std(ddof=0)))
+
+
+@dataclass(frozen=True)
+class EvalResult:
+    """Every episode of one evaluation and the summaries of :data:`METRIC_NAMES`."""
+
+    algo: str
+    scene: str
+    seed: int
+    params: SimParams
+    episodes: list[EpisodeResult]
+
+    def summary(self, name: str) -> MetricSummary:
+        if name not in METRIC_NAMES:
+            raise KeyError(f"unknown metric {name!r}; known: {', '.join(METRIC_NAMES)}")
+        return MetricSummary.of([getattr(episode, name) for episode in self.episodes])
+
+    def to_json_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for name in METRIC_NAMES:
+            summary = self.summary(name)
+            out[name] = {"mean": summary.mean, "std": summary.std}
+        out.update({"episodes": len(self.episodes), "algo": self.algo, "scene": self.scene, "seed": self.seed,
+                    "T": self.params.T, "params": self.params.to_dict(),
+                    "per_episode": [episode.to_json_dict() for episode in self.episodes]})
+        return out
+
+
+PolicyFactory = Callable[[], Policy]
+"""Builds a fresh policy; :func:`evaluate` calls it once and resets the policy before each episode."""
+
+
+def run_episode(policy: Policy, env: DisasterSimEnv, seed: int,
+                keep_trajectory: bool = False) -> EpisodeResult:
+    """One whole episode (until terminated or truncated); the metrics are the last step's ``info``."""
+    obs, info = env.reset(seed=seed)
+    policy.reset(env.scene, env.params, seed)
+    episode_return, refused, done = 0.0, 0, False
+    while not done:
+        action = np.asarray(policy.act(obs, env), dtype=np.int64)
+        obs, reward, terminated, truncated, info = env.step(action)
+        episode_return += reward
+        refused += int(np.count_nonzero(info["uv_blocked"]))
+        done = terminated or truncated
+    trajectory = np.asarray(env.trajectory_m) if keep_trajectory else None
+    collected = env.core.poi_collected_mbit[0].copy() if keep_trajectory else None
+    return EpisodeResult(seed=seed, zeta=info["zeta"], sigma=info["sigma"], kappa=info["kappa"],
+                         xi=info["xi"], energy_kj=info["energy_kj"], collected_mbit=info["collected_mbit"],
+                         dropped_mbit=info["dropped_mbit"], slots=int(info["slot"]),
+                         episode_return=float(episode_return), refused_moves=refused,
+                         trajectory_m=trajectory, poi_collected_mbit=collected)
+
+
+def evaluate(policy_factory: PolicyFactory, scene: str | Path | Scene, episodes: int = DEFAULT_EPISODES,
+             seed: int = 0, params: Mapping[str, Any] | None = None, progress: bool = True,
+             algo: str = "custom", keep_first_trajectory: bool = False) -> EvalResult:
+    """Run ``episodes`` whole episodes of ``scene`` (T from the scene, or from ``params``).
+
+    params: :class:`SimParams` overrides on top of the scene's. ``progress`` draws a tqdm bar on
+    stderr. ``keep_first_trajectory`` keeps episode 0's positions for rendering.
+    """
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    env = DisasterSimEnv(scene, **dict(params or {}))
+    policy = policy_factory()
+    results = []
+    bar = tqdm(range(episodes), desc=f"eval {algo} on {env.scene.name}", unit="episode", file=sys.stderr,
+               disable=not progress, leave=False)
+    for i in bar:
+        results.append(run_episode(policy, env, seed + i, keep_trajectory=keep_first_trajectory and i == 0))
+        bar.set_postfix(xi=f"{np.mean([r.xi for r in results]):.4f}")
+    bar.close()
+    env.close()
+    return EvalResult(algo=algo, scene=env.scene.name, seed=seed, params=env.params, episodes=results)

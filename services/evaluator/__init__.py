@@ -1,0 +1,1 @@
+"""The evaluator process: ``dvc-eval`` (see :mod:`disastervc.services.evaluator.cli`)."""

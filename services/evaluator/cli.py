@@ -1,0 +1,128 @@
+"""``dvc-eval``: evaluate a policy on a scene (section 6.2's protocol) and report eqs 4-7.
+
+Examples::
+
+    dvc-eval --algo sp-ga --scene tiny --episodes 5 --json out/sp.json --render out/sp
+    dvc-eval --algo random --scene city-earthquake --param snr0_db=17
+    dvc-eval --algo impala --checkpoint runs/impala/final.pt --scene city-earthquake --device cuda
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import click
+
+from disastervc.common.evaluation import (
+    DEFAULT_EPISODES,
+    POLICY_FACTORIES,
+    EvalResult,
+    PolicyError,
+    evaluate,
+    make_policy_factory,
+    metrics_table,
+    write_json,
+)
+from disastervc.common.sim.scene import Scene, SceneError, load_scene
+from disastervc.common.training.learned_policies import register_learned_policies
+
+
+def parse_assignments(pairs: tuple[str, ...], option: str) -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> dict; a value is parsed as JSON (numbers, true/false) or kept as text."""
+    values: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint=option)
+        try:
+            value: Any = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        values[key.strip()] = value
+    return values
+
+
+def _load_scene_and_params(scene_name: str, overrides: Mapping[str, Any]) -> Scene:
+    try:
+        scene = load_scene(scene_name)
+    except SceneError as exc:
+        raise click.BadParameter(str(exc), param_hint="--scene") from None
+    try:
+        scene.sim_params(**overrides)
+    except (TypeError, ValueError) as exc:
+        raise click.BadParameter(str(exc), param_hint="--param") from None
+    return scene
+
+
+def _render_first_episode(result: EvalResult, scene: Scene, folder: Path) -> list[Path]:
+    from disastervc.common.sim.render import render_trajectory_html, render_trajectory_png
+
+    first = result.episodes[0]
+    if first.trajectory_m is None or first.poi_collected_mbit is None:
+        raise click.ClickException("internal error: the first episode's trajectory was not kept")
+    folder.mkdir(parents=True, exist_ok=True)
+    metrics = {"zeta": first.zeta, "sigma": first.sigma, "kappa": first.kappa, "xi": first.xi,
+               "energy_kj": first.energy_kj}
+    title = f"{result.algo} on {result.scene}, seed {first.seed}"
+    stem = f"{result.algo}-{result.scene}-seed{first.seed}"
+    trajectory, collected = first.trajectory_m, first.poi_collected_mbit
+    png = render_trajectory_png(scene, trajectory, collected, folder / f"{stem}.png", metrics=metrics,
+                                title=title)
+    html = render_trajectory_html(scene, trajectory, collected, folder / f"{stem}.html", metrics=metrics,
+                                  title=title)
+    return [Path(png), Path(html)]
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--algo", required=True, metavar="NAME",
+              help="Policy to evaluate: one of the registered names (random, sp-ga, and learned algorithms).")
+@click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,
+              help="Checkpoint file of a learned algorithm (not for planners).")
+@click.option("--scene", "scene_name", default="city-earthquake", show_default=True, metavar="NAME_OR_PATH",
+              help="Bundled scene name or path to a scene file.")
+@click.option("--episodes", type=click.IntRange(min=1), default=DEFAULT_EPISODES, show_default=True,
+              help="Episodes to run (the paper averages 50).")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Seed of episode 0; episode i uses seed + i.")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="Write the full results (summary and per episode) to this JSON file.")
+@click.option("--render", "render_dir", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Write PNG and HTML trajectory pictures of the first episode into this folder.")
+@click.option("--param", "params", multiple=True, metavar="KEY=VALUE",
+              help="Override a simulator parameter (a SimParams field), e.g. --param snr0_db=17. Repeatable.")
+@click.option("--policy-option", "policy_options", multiple=True, metavar="KEY=VALUE",
+              help="Option for the policy builder, e.g. --policy-option generations=50 for sp-ga. "
+                   "Repeatable.")
+@click.option("--device", default="auto", show_default=True,
+              help="Device for learned policies (cpu, cuda, cuda:1; auto = cuda when available).")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
+def main(algo: str, checkpoint: Path | None, scene_name: str, episodes: int, seed: int,
+         json_path: Path | None, render_dir: Path | None, params: tuple[str, ...],
+         policy_options: tuple[str, ...], device: str, progress: bool) -> None:
+    """Evaluate a policy on a DisasterSim scene and print zeta, sigma, kappa, xi and energy (mean, std)."""
+    register_learned_policies()
+    if algo not in POLICY_FACTORIES:
+        raise click.BadParameter(f"unknown algorithm {algo!r}; known: {', '.join(sorted(POLICY_FACTORIES))}",
+                                 param_hint="--algo")
+    overrides = parse_assignments(params, "--param")
+    options = parse_assignments(policy_options, "--policy-option")
+    scene = _load_scene_and_params(scene_name, overrides)
+    try:
+        factory = make_policy_factory(algo, checkpoint=checkpoint, device=device, options=options)
+    except (PolicyError, ValueError, OSError) as exc:
+        raise click.UsageError(str(exc)) from None
+    result = evaluate(factory, scene, episodes=episodes, seed=seed, params=overrides, progress=progress,
+                      algo=algo, keep_first_trajectory=render_dir is not None)
+    click.echo(metrics_table(result))
+    if json_path is not None:
+        click.echo(f"\nwrote {write_json(result, json_path)}")
+    if render_dir is not None:
+        for path in _render_first_episode(result, scene, render_dir):
+            click.echo(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
