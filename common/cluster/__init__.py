@@ -1,0 +1,1 @@
+"""Settings shared by the distributed services and their coordinator (no sockets are opened here)."""

@@ -1,0 +1,78 @@
+"""The ``[cluster]`` table: endpoints, socket options and supervision settings of a distributed run.
+
+Endpoints are ZeroMQ addresses. Who binds and who connects::
+
+    trajectories   replay binds PULL      actors connect PUSH     (actor -> replay)
+    batches        replay binds ROUTER    learner connects DEALER (learner asks, replay answers)
+    weights        learner binds PUB      actors connect SUB      (learner -> actors)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+from disastervc.common.config.loader import build_dataclass
+from disastervc.common.wire.sockets import SocketConfig
+
+
+@dataclass(frozen=True)
+class ClusterConfig:
+    """How the services talk and how the coordinator supervises them."""
+
+    trajectories: str = "tcp://127.0.0.1:5555"
+    """Replay's PULL endpoint for actors' trajectory batches."""
+    batches: str = "tcp://127.0.0.1:5556"
+    """Replay's ROUTER endpoint the learner asks for batches on."""
+    weights: str = "tcp://127.0.0.1:5557"
+    """Learner's PUB endpoint for versioned weights."""
+    sockets: SocketConfig = field(default_factory=SocketConfig)
+    """High-water marks, LINGER, MAXMSGSIZE, timeouts, heartbeats and reconnect backoff."""
+    republish_interval_s: float = 2.0
+    """The learner re-sends its latest weights this often, so actors that join late get them."""
+    batch_prefetch: int = 2
+    """Batch requests the learner keeps outstanding, so a batch is in flight while it updates."""
+    weights_wait_s: float = 120.0
+    """How long a new actor waits for its first weights before it gives up (exit status 3)."""
+    restart_budget: int = 5
+    """Restarts of crashed processes the coordinator allows per service before it gives up."""
+    restart_backoff_s: float = 1.0
+    """First delay before a restart; doubles on each further restart of the same process."""
+    stop_timeout_s: float = 8.0
+    """SIGTERM, then SIGKILL after this long: every process is gone within it."""
+    scrape_interval_s: float = 1.0
+    """How often the coordinator reads its processes' metrics for progress and the budget."""
+    metrics_host: str = "127.0.0.1"
+    """Interface the /metrics endpoints bind to (loopback unless told otherwise)."""
+    base_metrics_port: int = 0
+    """0: the coordinator picks free ports; otherwise processes get consecutive ports from here."""
+    actor_threads: int = 1
+    """torch threads per actor: inference on small batches gains nothing from more, and actors
+    competing for cores with the learner slow everyone."""
+    learner_threads: int = 0
+    """torch threads of the learner; 0 means the cores left after one per actor (at least 1)."""
+
+    def __post_init__(self) -> None:
+        for name in ("trajectories", "batches", "weights"):
+            address = getattr(self, name)
+            if not isinstance(address, str) or "://" not in address:
+                raise ValueError(f"cluster.{name} must be a ZeroMQ address like tcp://127.0.0.1:5555, "
+                                 f"got {address!r}")
+        for name in ("republish_interval_s", "weights_wait_s", "restart_backoff_s", "stop_timeout_s",
+                     "scrape_interval_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"cluster.{name} must be > 0, got {getattr(self, name)!r}")
+        at_least_one = ("batch_prefetch", "actor_threads")
+        for name in ("batch_prefetch", "restart_budget", "base_metrics_port", "actor_threads", "learner_threads"):
+            value = getattr(self, name)
+            minimum = 1 if name in at_least_one else 0
+            if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+                raise ValueError(f"cluster.{name} must be an integer >= {minimum}, got {value!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], where: str = "cluster") -> ClusterConfig:
+        return build_dataclass(cls, values, where)

@@ -1,0 +1,75 @@
+"""Checkpoints: written to a temporary file and renamed, loaded with ``torch.load(weights_only=True)``.
+
+A checkpoint is a dict of tensors, numbers, strings, lists and dicts only (no pickled objects), so
+loading it cannot run code. An interrupted write leaves the previous checkpoint in place.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+CHECKPOINT_FORMAT = "disastervc-checkpoint/1"
+_NAME = re.compile(r"^update-(\d{9})\.pth$")
+
+
+class CheckpointError(ValueError):
+    """A checkpoint file is missing, unreadable or not one of ours; the message names the file."""
+
+
+def save_checkpoint(folder: Path, updates: int, payload: dict[str, Any], keep: int = 3) -> Path:
+    """Write ``payload`` as ``folder/update-NNNNNNNNN.pth`` atomically, keep the newest ``keep`` files,
+    and point ``folder/latest.pth`` at it (a copy-free hard link where possible)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    target = folder / f"update-{updates:09d}.pth"
+    document = {"format": CHECKPOINT_FORMAT, **payload}
+    with tempfile.NamedTemporaryFile(dir=folder, prefix=".tmp-", suffix=".pth", delete=False) as handle:
+        temporary = Path(handle.name)
+    try:
+        torch.save(document, temporary)
+        with open(temporary, "rb") as stream:
+            os.fsync(stream.fileno())
+        os.replace(temporary, target)
+    finally:
+        temporary.unlink(missing_ok=True)
+    _link_latest(folder, target)
+    for old in sorted(p for p in folder.iterdir() if _NAME.match(p.name))[:-keep]:
+        old.unlink(missing_ok=True)
+    return target
+
+
+def _link_latest(folder: Path, target: Path) -> None:
+    latest_tmp = folder / ".latest.tmp"
+    latest_tmp.unlink(missing_ok=True)
+    try:
+        os.link(target, latest_tmp)
+    except OSError:
+        latest_tmp.write_bytes(target.read_bytes())
+    os.replace(latest_tmp, folder / "latest.pth")
+
+
+def latest_checkpoint(folder: Path) -> Path | None:
+    """The newest numbered checkpoint in ``folder``, or None."""
+    if not folder.is_dir():
+        return None
+    numbered = sorted(p for p in folder.iterdir() if _NAME.match(p.name))
+    return numbered[-1] if numbered else None
+
+
+def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load and check a checkpoint; any problem is a CheckpointError naming the file."""
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {path}: no such file")
+    try:
+        document = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # torch raises many types for a corrupt or foreign file
+        raise CheckpointError(f"checkpoint {path}: cannot be read ({type(exc).__name__}: {exc})") from None
+    if not isinstance(document, dict) or document.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {path}: not a DisasterVC checkpoint "
+                              f"(format {document.get('format') if isinstance(document, dict) else None!r})")
+    return document

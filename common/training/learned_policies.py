@@ -1,0 +1,69 @@
+"""The learned algorithms as evaluation policies: ``dvc-eval --algo impala --checkpoint FILE``.
+
+:func:`register_learned_policies` adds ``drl-disastervc``, ``impala``, ``impact`` and ``ca2c`` to the
+evaluation registry; each loads a checkpoint written by the trainer or the learner service and acts
+greedily (the most likely action of every UV's every component).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from disastervc.common.algos.config import ALGO_NAMES
+from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.evaluation.registry import POLICY_FACTORIES, PolicyError, register_policy
+from disastervc.common.sim.env import DisasterSimEnv
+from disastervc.common.sim.scene import Scene
+from disastervc.common.training.checkpoint import CheckpointError, load_checkpoint
+
+
+class LearnedPolicy:
+    """A checkpoint's acting model behind the evaluation Policy protocol."""
+
+    def __init__(self, policy: ActorPolicy, greedy: bool = True) -> None:
+        self.policy = policy
+        self.greedy = greedy
+        self.generator = torch.Generator().manual_seed(0)
+
+    def reset(self, scene: Scene, params: Any, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    def act(self, obs: np.ndarray, env: DisasterSimEnv) -> np.ndarray:
+        actions, _ = self.policy.act(obs[None], self.generator, greedy=self.greedy)
+        return actions[0]
+
+
+def load_learned_policy(algo: str, checkpoint: Path, device: str = "cpu", greedy: bool = True) -> LearnedPolicy:
+    """The policy of ``checkpoint``, which must have been trained with ``algo``."""
+    try:
+        document = load_checkpoint(checkpoint, map_location="cpu")
+    except CheckpointError as exc:
+        raise PolicyError(str(exc)) from None
+    trained = document["learner"]["config_name"]
+    if trained != algo:
+        raise PolicyError(f"checkpoint {checkpoint} was trained with {trained!r}, not {algo!r}")
+    resolved = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
+    return LearnedPolicy(ActorPolicy.from_checkpoint(document["learner"], device=resolved), greedy=greedy)
+
+
+def _builder(algo: str):  # noqa: ANN202 - a PolicyBuilder
+    def build(checkpoint: Path | None, device: str, options: Mapping[str, Any]) -> LearnedPolicy:
+        unknown = sorted(set(options) - {"greedy"})
+        if unknown:
+            raise PolicyError(f"algorithm {algo!r}: unknown option {', '.join(unknown)}; known: greedy")
+        assert checkpoint is not None
+        return load_learned_policy(algo, checkpoint, device, greedy=bool(options.get("greedy", True)))
+    return build
+
+
+def register_learned_policies() -> None:
+    """Register every learned algorithm once (later calls do nothing)."""
+    for name in ALGO_NAMES:
+        if name not in POLICY_FACTORIES:
+            register_policy(name, _builder(name), needs_checkpoint=True,
+                            description=f"{name} from a checkpoint, greedy actions")

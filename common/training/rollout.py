@@ -1,0 +1,70 @@
+"""Actor-side experience collection (Algorithm 1 of the paper): unroll a batch of envs for n steps with
+the actor's copy of the policy and package the result as a TrajectoryBatch."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from disastervc.common.algos.batch import TrajectoryBatch
+from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.sim.batched import BatchedDisasterSim, FinishedEpisode
+
+
+@dataclass
+class RolloutTiming:
+    """Seconds spent in env stepping and in policy inference during one unroll."""
+
+    env_s: float = 0.0
+    policy_s: float = 0.0
+
+
+class RolloutWorker:
+    """Unrolls ``envs`` for ``unroll_length`` steps at a time, carrying the last observation across
+    unrolls so that consecutive batches continue the same episodes."""
+
+    def __init__(self, envs: BatchedDisasterSim, policy: ActorPolicy, unroll_length: int, seed: int) -> None:
+        if unroll_length < 1:
+            raise ValueError(f"unroll_length must be at least 1, got {unroll_length}")
+        self.envs = envs
+        self.policy = policy
+        self.unroll_length = unroll_length
+        self.generator = torch.Generator().manual_seed(seed)
+        self._obs = envs.reset(seed=seed).copy()
+        self.env_steps = 0
+        n, shape, components = envs.n_envs, envs.obs_shape, envs.n_uvs * 3
+        self._obs_buffer = np.zeros((unroll_length + 1, n, *shape), dtype=np.float32)
+        self._actions = np.zeros((unroll_length, n, components), dtype=np.int64)
+        self._rewards = np.zeros((unroll_length, n), dtype=np.float32)
+        self._logp = np.zeros((unroll_length, n), dtype=np.float32)
+        self._dones = np.zeros((unroll_length, n), dtype=bool)
+
+    def collect(self) -> tuple[TrajectoryBatch, list[FinishedEpisode], RolloutTiming]:
+        """One unroll; returns fresh arrays (the batch may be sent or stored while the next is made)."""
+        timing = RolloutTiming()
+        finished: list[FinishedEpisode] = []
+        self._obs_buffer[0] = self._obs
+        version = self.policy.version
+        for t in range(self.unroll_length):
+            started = time.perf_counter()
+            actions, logp = self.policy.act(self._obs_buffer[t], self.generator)
+            stepped = time.perf_counter()
+            obs, rewards, terminated, truncated, info = self.envs.step(actions)
+            timing.policy_s += stepped - started
+            timing.env_s += time.perf_counter() - stepped
+            self._obs_buffer[t + 1] = obs
+            self._actions[t] = actions
+            self._rewards[t] = rewards
+            self._logp[t] = logp
+            self._dones[t] = terminated | truncated
+            finished.extend(info.finished)
+        self._obs = self._obs_buffer[-1].copy()
+        self.env_steps += self.unroll_length * self.envs.n_envs
+        batch = TrajectoryBatch(obs=self._obs_buffer.copy(), actions=self._actions.copy(),
+                                rewards=self._rewards.copy(), behaviour_logp=self._logp.copy(),
+                                dones=self._dones.copy(),
+                                weight_version=np.full(self.envs.n_envs, version, dtype=np.int64))
+        return batch, finished, timing

@@ -1,0 +1,149 @@
+"""Actors and learner in one process (the serial mode of STYLE.md): the same RolloutWorker, RER and
+Learner the distributed services use, called in turn. This is how the algorithms are tested and debugged
+without a cluster, and what ``dvc-train`` runs."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from disastervc.common.algos.config import AlgoConfig, make_algo_config
+from disastervc.common.algos.learner import Learner
+from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.algos.rer import RepetitiveReplay
+from disastervc.common.sim.batched import BatchedDisasterSim
+from disastervc.common.sim.scene import load_scene
+from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from disastervc.common.training.config import TrainConfig
+from disastervc.common.training.episodes import EpisodeTracker
+from disastervc.common.training.evaluation import evaluate_greedy
+from disastervc.common.training.progress import Progress
+from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class TrainSummary:
+    """What a finished run reports (also written as run_dir/summary.json)."""
+
+    env_steps: int
+    updates: int
+    episodes: int
+    weight_version: int
+    wall_s: float
+    evaluation: dict[str, float]
+    training_episodes: dict[str, float]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
+                "weight_version": self.weight_version, "wall_s": self.wall_s, **self.evaluation,
+                "evaluation": self.evaluation, "training_episodes": self.training_episodes}
+
+
+def replay_for(config: AlgoConfig) -> RepetitiveReplay:
+    """RER with b_M batches of b_K uses (section 4.1.1); without RER a one-slot, one-use queue."""
+    return RepetitiveReplay(capacity=config.b_M, max_uses=config.b_K)
+
+
+class SerialTrainer:
+    """Runs ``TrainConfig`` to its env-step budget, with checkpoints, TensorBoard and progress."""
+
+    def __init__(self, config: TrainConfig, show_progress: bool = True) -> None:
+        self.config = config
+        self.run_dir = Path(config.run_dir)
+        self.scene = load_scene(config.scene)
+        self.algo = make_algo_config(config.algo, **config.algo_overrides)
+        torch.manual_seed(config.seed)
+        np.random.seed(config.seed % (2**32))
+        envs_per_actor = config.envs_per_actor or self.algo.sequences_per_batch
+        self.workers = []
+        for index in range(config.actors):
+            envs = BatchedDisasterSim(self.scene, n_envs=envs_per_actor, **config.sim_params)
+            policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, self.algo, device="cpu")
+            self.workers.append(RolloutWorker(envs, policy, self.algo.unroll_length, seed=config.seed * 1000 + index))
+        first = self.workers[0].envs
+        self.learner = Learner(self.algo, first.obs_shape, first.n_uvs, first.action_dims, device=config.device)
+        self.replay = replay_for(self.algo)
+        self.tracker = EpisodeTracker()
+        self.env_steps = 0
+        self.show_progress = show_progress
+        if config.resume:
+            self._resume()
+        self._broadcast(*self.learner.publish_weights())
+
+    def _resume(self) -> None:
+        path = latest_checkpoint(self.run_dir / "checkpoints")
+        if path is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}")
+        document = load_checkpoint(path, map_location=self.config.device)
+        if document.get("algo") != self.algo.to_dict():
+            raise ValueError(f"--resume: {path} was trained with a different algorithm config")
+        self.learner.load_state_dict(document["learner"])
+        self.env_steps = int(document["env_steps"])
+        self.tracker.episodes = int(document["episodes"])
+        log.info("resumed from %s at update %d, %d env steps", path, self.learner.updates, self.env_steps)
+
+    def _broadcast(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        for worker in self.workers:
+            worker.policy.load_weights(version, weights)
+
+    def checkpoint(self) -> Path:
+        payload = {"algo": self.algo.to_dict(), "learner": self.learner.state_dict(),
+                   "env_steps": self.env_steps, "episodes": self.tracker.episodes,
+                   "scene": self.scene.name, "train_config": json.dumps(self.config.to_dict())}
+        return save_checkpoint(self.run_dir / "checkpoints", self.learner.updates, payload)
+
+    def run(self) -> TrainSummary:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(json.dumps(
+            {"train": self.config.to_dict(), "algo": self.algo.to_dict(),
+             "sim": self.scene.sim_params(**self.config.sim_params).to_dict()}, indent=1) + "\n")
+        updates_per_batch = self.algo.b_K if self.algo.use_rer else 1
+        started = time.perf_counter()
+        last_checkpoint = self.learner.updates
+        with ScalarWriter(self.run_dir / "tb") as scalars, Progress(
+                self.config.total_env_steps, initial=self.env_steps, enabled=self.show_progress) as progress:
+            while self.env_steps < self.config.total_env_steps:
+                for worker in self.workers:
+                    batch, finished, _ = worker.collect()
+                    self.env_steps += batch.n_transitions
+                    self.tracker.add(finished)
+                    self.replay.add(batch, batch.n_transitions)
+                stats: dict[str, float] = {}
+                for _ in range(updates_per_batch * len(self.workers)):
+                    item = self.replay.sample()
+                    if item is None:
+                        break
+                    stats = stats_to_dict(self.learner.update(item))
+                    if self.learner.should_publish():
+                        self._broadcast(*self.learner.publish_weights())
+                scalars.add_many("learner", stats, self.env_steps)
+                scalars.add_many("episode", self.tracker.means(), self.env_steps)
+                progress.update(self.env_steps, self.learner.updates, self.tracker.episodes, self.tracker.means())
+                if self.learner.updates - last_checkpoint >= self.config.checkpoint_every_updates:
+                    self.checkpoint()
+                    last_checkpoint = self.learner.updates
+            self.checkpoint()
+            evaluation = self._evaluate()
+            scalars.add_many("eval", evaluation, self.env_steps)
+        summary = TrainSummary(env_steps=self.env_steps, updates=self.learner.updates,
+                               episodes=self.tracker.episodes, weight_version=self.workers[0].policy.version,
+                               wall_s=time.perf_counter() - started, evaluation=evaluation,
+                               training_episodes=self.tracker.means())
+        (self.run_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n")
+        return summary
+
+    def _evaluate(self) -> dict[str, float]:
+        if self.config.eval_episodes == 0:
+            return {}
+        policy = self.workers[0].policy
+        return evaluate_greedy(policy, self.scene, self.config.eval_episodes, self.config.sim_params)

@@ -1,0 +1,1 @@
+"""`dvc-actor`: steps a batch of DisasterSim envs and pushes trajectory batches to the replay."""

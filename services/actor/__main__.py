@@ -1,0 +1,3 @@
+from disastervc.services.actor.cli import main
+
+main()

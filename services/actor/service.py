@@ -1,0 +1,162 @@
+"""The actor process (Algorithm 1): steps a batch of DisasterSim envs with its copy of the policy,
+PUSHes n-step trajectory batches to the replay, and takes the newest weights the learner PUBlishes.
+
+A new actor waits for its first weights (the learner re-publishes the latest periodically, so an
+actor joining after the last publish still gets them). It reports its weight version, policy lag,
+finished episodes' metrics and where its time goes.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+import torch
+import zmq
+
+from disastervc.common.algos.config import make_algo_config
+from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.sim.batched import BatchedDisasterSim, FinishedEpisode
+from disastervc.common.sim.scene import load_scene
+from disastervc.common.telemetry import metrics as catalogue
+from disastervc.common.telemetry.logging_setup import RateLimitedLogger
+from disastervc.common.telemetry.metrics import MetricsRegistry
+from disastervc.common.training.config import TrainConfig
+from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.schemas import weights_schema
+from disastervc.common.wire.sockets import make_socket, recv_message, send_message
+
+log = logging.getLogger(__name__)
+EPISODE_FIELDS = ("zeta", "sigma", "kappa", "xi", "energy_kj", "collected_mbit", "dropped_mbit",
+                  "episode_return", "episode_length")
+
+
+class NoWeightsError(RuntimeError):
+    """No weights arrived from the learner within ``weights_wait_s``."""
+
+
+class ActorService:
+    """Owns the actor's sockets around a RolloutWorker."""
+
+    def __init__(self, actor_id: int, train: TrainConfig, cluster: ClusterConfig, metrics: MetricsRegistry,
+                 n_envs: int | None = None) -> None:
+        self.actor_id = actor_id
+        self.train = train
+        self.cluster = cluster
+        self.algo = make_algo_config(train.algo, **train.algo_overrides)
+        torch.set_num_threads(cluster.actor_threads)
+        n_envs = n_envs or train.envs_per_actor or self.algo.sequences_per_batch
+        envs = BatchedDisasterSim(load_scene(train.scene), n_envs=n_envs, **train.sim_params)
+        self.policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, self.algo, device="cpu")
+        self.worker = RolloutWorker(envs, self.policy, self.algo.unroll_length, seed=train.seed * 1000 + actor_id)
+        self.context = zmq.Context.instance()
+        self.sub = make_socket(self.context, zmq.SUB, cluster.sockets, connect=cluster.weights)
+        self.push = make_socket(self.context, zmq.PUSH, cluster.sockets, connect=cluster.trajectories)
+        self.sender = sender_id(f"actor{actor_id}")
+        self.seq = 0
+        self.newest_seen = 0
+        self.schema = weights_schema()
+        self.rejections = RateLimitedLogger(log, interval_s=10.0)
+        self._metrics(metrics)
+
+    def _metrics(self, metrics: MetricsRegistry) -> None:
+        label = str(self.actor_id)
+        self.m_env_steps = metrics.create(catalogue.ENV_STEPS)
+        self.m_episodes = metrics.create(catalogue.EPISODES)
+        self.m_episode = {name: metrics.create(spec) for name, spec in (
+            ("zeta", catalogue.EPISODE_ZETA), ("sigma", catalogue.EPISODE_SIGMA),
+            ("kappa", catalogue.EPISODE_KAPPA), ("xi", catalogue.EPISODE_XI))}
+        self.m_sent = metrics.create(catalogue.TRAJECTORIES_SENT)
+        self.m_dropped = metrics.create(catalogue.TRAJECTORIES_DROPPED)
+        self.m_version = metrics.create(catalogue.WEIGHT_VERSION).labels(actor=label)
+        self.m_lag = metrics.gauge("dvc_actor_policy_lag_versions",
+                                   "Newest weight version seen minus the version acting.", ("actor",)).labels(
+            actor=label)
+        self.m_latency = metrics.create(catalogue.WEIGHT_BROADCAST_LATENCY)
+        self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.",
+                                          ("reason",))
+        self.m_seconds = metrics.counter("dvc_actor_seconds_total", "Where the actor's time goes.", ("part",))
+
+    # -- weights --------------------------------------------------------------------------------------
+    def _take_weights(self, timeout_ms: int) -> bool:
+        """Drain the SUB socket and load the newest weights; True if new weights were loaded."""
+        newest = None
+        frames = recv_message(self.sub, timeout_ms, copy=False)
+        while frames is not None:
+            try:
+                message = decode(frames, self.schema)
+                if message.meta["version"] > max(self.policy.version, newest.meta["version"] if newest else 0):
+                    newest = message
+                self.newest_seen = max(self.newest_seen, message.meta["version"])
+            except ProtocolError as exc:
+                self.m_rejected.labels(reason=exc.reason).inc()
+                self.rejections.warning(exc.reason, "rejected weights (%s): %s", exc.reason, exc.detail)
+            frames = recv_message(self.sub, 0, copy=False)
+        if newest is None:
+            return False
+        try:
+            self.policy.load_weights(int(newest.meta["version"]), {k: np.array(v) for k, v in newest.arrays.items()})
+        except ValueError as exc:
+            self.m_rejected.labels(reason="invalid").inc()
+            self.rejections.warning("invalid", "weights do not fit the policy: %s", exc)
+            return False
+        published_at = newest.meta.get("published_at")
+        if isinstance(published_at, float):
+            self.m_latency.observe(max(time.time() - published_at, 0.0))
+        self.m_version.set(self.policy.version)
+        return True
+
+    def wait_for_weights(self, stop) -> None:  # noqa: ANN001
+        deadline = time.monotonic() + self.cluster.weights_wait_s
+        while not stop.is_set():
+            if self._take_weights(timeout_ms=500):
+                log.info("actor %d: weights version %d", self.actor_id, self.policy.version)
+                return
+            if time.monotonic() > deadline:
+                raise NoWeightsError(f"no weights from {self.cluster.weights} within {self.cluster.weights_wait_s} s")
+
+    # -- the loop -------------------------------------------------------------------------------------
+    def run(self, stop, max_env_steps: int | None = None) -> None:  # noqa: ANN001
+        log.info("actor %d: %d envs, trajectories to %s, weights from %s", self.actor_id,
+                 self.worker.envs.n_envs, self.cluster.trajectories, self.cluster.weights)
+        try:
+            self.wait_for_weights(stop)
+            while not stop.is_set() and (max_env_steps is None or self.worker.env_steps < max_env_steps):
+                started = time.perf_counter()
+                self._take_weights(timeout_ms=0)
+                batch, finished, timing = self.worker.collect()
+                self.m_env_steps.inc(batch.n_transitions)
+                self._record_episodes(finished)
+                encoded = time.perf_counter()
+                meta = {"actor_id": self.actor_id, "episodes": [_episode_meta(e) for e in finished]}
+                frames = encode("trajectory", batch.arrays(), meta, self._next_seq(), self.sender)
+                if send_message(self.push, frames):
+                    self.m_sent.inc()
+                else:
+                    self.m_dropped.labels(reason="hwm").inc()
+                done = time.perf_counter()
+                self.m_lag.set(self.newest_seen - self.policy.version)
+                self.m_seconds.labels(part="env").inc(timing.env_s)
+                self.m_seconds.labels(part="policy").inc(timing.policy_s)
+                self.m_seconds.labels(part="send").inc(done - encoded)
+                self.m_seconds.labels(part="other").inc(max(encoded - started - timing.env_s - timing.policy_s, 0))
+        finally:
+            self.sub.close(linger=0)
+            self.push.close(linger=0)
+
+    def _record_episodes(self, finished: list[FinishedEpisode]) -> None:
+        for episode in finished:
+            self.m_episodes.inc()
+            for name, gauge in self.m_episode.items():
+                gauge.set(getattr(episode, name))
+
+    def _next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+
+def _episode_meta(episode: FinishedEpisode) -> dict[str, float]:
+    return {name: float(getattr(episode, name)) for name in EPISODE_FIELDS}

@@ -1,0 +1,3 @@
+from disastervc.services.coordinator.cli import main
+
+main()

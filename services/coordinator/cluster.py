@@ -1,0 +1,215 @@
+"""One distributed run on this host: plan the processes, launch and supervise them, show progress,
+stop at the env-step budget or on a signal, evaluate the final checkpoint and write summary.json."""
+
+from __future__ import annotations
+
+import json
+import logging
+import socket
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.sim.scene import load_scene
+from disastervc.common.telemetry import metrics as catalogue
+from disastervc.common.telemetry.metrics import MetricsRegistry, write_file_sd
+from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
+from disastervc.common.training.config import TrainConfig
+from disastervc.common.training.evaluation import evaluate_greedy
+from disastervc.common.training.progress import Progress
+from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
+from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
+
+log = logging.getLogger(__name__)
+STOP_ORDER = ("actor", "learner", "replay")
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+        probe.bind((host, 0))
+        return int(probe.getsockname()[1])
+
+
+def loopback_endpoints(cluster: ClusterConfig) -> ClusterConfig:
+    """The cluster config with fresh free loopback ports for the three endpoints."""
+    return replace(cluster, trajectories=f"tcp://127.0.0.1:{free_port()}",
+                   batches=f"tcp://127.0.0.1:{free_port()}", weights=f"tcp://127.0.0.1:{free_port()}")
+
+
+def loadable_config(train: TrainConfig, cluster: ClusterConfig) -> dict[str, Any]:
+    """The resolved settings in the config-file layout every service's --config reads."""
+    values = train.to_dict()
+    return {"train": {k: v for k, v in values.items() if k not in ("algo_overrides", "sim_params")},
+            "algo": train.algo_overrides, "sim": train.sim_params, "cluster": cluster.to_dict()}
+
+
+@dataclass
+class RunResult:
+    summary: dict[str, Any]
+    run_dir: Path
+    interrupted: bool
+
+
+class ClusterRun:
+    """Coordinator of replay + learner + N actors (or, for ca2c, a synchronous learner alone)."""
+
+    def __init__(self, train: TrainConfig, cluster: ClusterConfig, metrics_port: int | None = None,
+                 show_progress: bool = True) -> None:
+        self.train = train
+        self.cluster = cluster
+        self.run_dir = Path(train.run_dir).resolve()
+        self.train = replace(train, run_dir=str(self.run_dir))
+        self.synchronous = train.algo == "ca2c"
+        self.show_progress = show_progress
+        self.metrics = MetricsRegistry("coordinator")
+        self.metrics_port = metrics_port
+        self.m_restarts = self.metrics.create(catalogue.PROCESS_RESTARTS)
+        self.m_env_steps = self.metrics.gauge("dvc_cluster_env_steps", "Env steps taken by all actors so far.")
+        self.m_running = self.metrics.gauge("dvc_cluster_processes_running", "Child processes alive.")
+        self.view = ClusterView()
+        self.last_metrics_text: dict[str, str] = {}
+
+    def plan(self) -> list[ProcessSpec]:
+        config_path = self.run_dir / "config.json"
+        base = (sys.executable, "-m")
+        common = ("--config", str(config_path))
+        logs = self.run_dir / "logs"
+        host = self.cluster.metrics_host
+        specs = []
+
+        def port() -> int:
+            return free_port(host) if self.cluster.base_metrics_port == 0 else \
+                self.cluster.base_metrics_port + len(specs)
+
+        if not self.synchronous:
+            p = port()
+            specs.append(ProcessSpec("replay", "replay", (*base, "disastervc.services.replay", *common,
+                                     "--metrics-port", str(p), "--log-file", str(logs / "replay.log")),
+                                     logs / "replay.stdout", p, host))
+        p = port()
+        learner_extra = ("--synchronous",) if self.synchronous else ()
+        specs.append(ProcessSpec("learner", "learner", (*base, "disastervc.services.learner", *common,
+                                 *learner_extra, "--metrics-port", str(p), "--log-file", str(logs / "learner.log")),
+                                 logs / "learner.stdout", p, host))
+        for index in range(0 if self.synchronous else self.train.actors):
+            p = port()
+            specs.append(ProcessSpec(f"actor{index}", "actor", (*base, "disastervc.services.actor", *common,
+                                     "--actor-id", str(index), "--metrics-port", str(p),
+                                     "--log-file", str(logs / f"actor{index}.log")),
+                                     logs / f"actor{index}.stdout", p, host))
+        return specs
+
+    def write_run_files(self, specs: list[ProcessSpec], coordinator_port: int) -> None:
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        (self.run_dir / "config.json").write_text(json.dumps(loadable_config(self.train, self.cluster), indent=1))
+        targets = [(s.host, s.metrics_port, {"service": s.service, "process": s.name}) for s in specs]
+        targets.append((self.cluster.metrics_host, coordinator_port, {"service": "coordinator",
+                                                                      "process": "coordinator"}))
+        write_file_sd(self.run_dir / "prometheus_targets.json", targets)
+
+    def run(self, stop) -> RunResult:  # noqa: ANN001 - StopSignal
+        specs = self.plan()
+        coordinator_port = self.metrics.serve(self.metrics_port or 0, host=self.cluster.metrics_host)
+        self.write_run_files(specs, coordinator_port)
+        supervisor = Supervisor(specs, self.cluster.restart_budget, self.cluster.restart_backoff_s,
+                                on_restart=lambda service: self.m_restarts.labels(service=service).inc())
+        started = time.perf_counter()
+        failed: list[str] = []
+        supervisor.start_all()
+        try:
+            failed = self._watch(supervisor, specs, stop)
+        finally:
+            supervisor.stop(STOP_ORDER, self.cluster.stop_timeout_s)
+            self.metrics.stop()
+        summary = self._summary(supervisor, time.perf_counter() - started, failed)
+        (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
+
+    def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
+        with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress:
+            while not stop.wait(self.cluster.scrape_interval_s):
+                failed = supervisor.poll()
+                if failed:
+                    log.error("%s crashed more than %d times: stopping the run", ", ".join(failed),
+                              self.cluster.restart_budget)
+                    return failed
+                for spec in specs:
+                    text = scrape_text(spec.host, spec.metrics_port)
+                    if text is not None:
+                        self.last_metrics_text[spec.name] = text
+                        self.view.update(spec.name, parse_samples(text))
+                env_steps = self.view.count("dvc_env_steps_total")
+                self.m_env_steps.set(env_steps)
+                self.m_running.set(supervisor.running())
+                progress.update(env_steps, self.view.count("dvc_learner_updates_total"),
+                                self.view.count("dvc_episodes_total"), self.view.latest_episode)
+                if env_steps >= self.train.total_env_steps:
+                    log.info("env-step budget reached (%d)", env_steps)
+                    return []
+        return []
+
+    def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
+        view = self.view
+        sent = view.count("dvc_trajectory_batches_sent_total")
+        received = view.count("dvc_trajectory_batches_received_total")
+        summary: dict[str, Any] = {
+            "algo": self.train.algo, "scene": self.train.scene, "run_dir": str(self.run_dir),
+            "env_steps": view.count("dvc_env_steps_total"), "episodes": view.count("dvc_episodes_total"),
+            "updates": 0, "weight_version": view.weight_version, "wall_s": round(wall_s, 1),
+            "trajectory_batches_sent": sent, "trajectory_batches_received": received,
+            "messages_rejected": view.count("dvc_messages_rejected_total"),
+            "batches_lost_in_flight": max(sent - received - view.count("dvc_messages_rejected_total"), 0),
+            "replay_batches_dropped": view.count("dvc_replay_batches_dropped_total"),
+            "replay_batches_served": view.count("dvc_replay_batches_served_total"),
+            "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},
+            "failed": failed, "last_training_episode": view.latest_episode,
+        }
+        summary["processes"] = self._process_report(supervisor)
+        summary.update(self._final_evaluation())
+        return summary
+
+    def _process_report(self, supervisor: Supervisor) -> dict[str, Any]:
+        """Per process: pids it ran as, exit codes, restarts, and key values of its last scrape, whose
+        full text is kept in RUN_DIR/metrics/NAME.prom."""
+        folder = self.run_dir / "metrics"
+        folder.mkdir(exist_ok=True)
+        report: dict[str, Any] = {}
+        for name, managed in supervisor.processes.items():
+            text = self.last_metrics_text.get(name, "")
+            (folder / f"{name}.prom").write_text(text)
+            samples = parse_samples(text) if text else {}
+            entry: dict[str, Any] = {"pids": managed.pids, "exit_codes": managed.exit_codes,
+                                     "restarts": managed.restarts}
+            for key, metric in (("env_steps", "dvc_env_steps_total"), ("updates", "dvc_learner_updates_total"),
+                                ("weight_version", "dvc_actor_weight_version"),
+                                ("batches_sent", "dvc_trajectory_batches_sent_total"),
+                                ("batches_received", "dvc_trajectory_batches_received_total"),
+                                ("batches_served", "dvc_replay_batches_served_total")):
+                if metric in samples:
+                    entry[key] = total(samples, metric)
+            if "dvc_learner_batches_received_total" in samples:
+                entry["batches_by_actor"] = {labels.get("actor", "?"): value for labels, value
+                                             in samples["dvc_learner_batches_received_total"]}
+            report[name] = entry
+        return report
+
+    def _final_evaluation(self) -> dict[str, Any]:
+        path = latest_checkpoint(self.run_dir / "checkpoints")
+        if path is None:
+            log.warning("no checkpoint in %s: nothing to evaluate", self.run_dir / "checkpoints")
+            return {}
+        document = load_checkpoint(path)
+        counters = document["learner"]["counters"]
+        result: dict[str, Any] = {"updates": int(counters["updates"]),
+                                  "weight_version": int(counters["weight_version"]), "checkpoint": str(path)}
+        if self.train.eval_episodes > 0:
+            policy = ActorPolicy.from_checkpoint(document["learner"])
+            evaluation = evaluate_greedy(policy, load_scene(self.train.scene), self.train.eval_episodes,
+                                         self.train.sim_params)
+            result.update(evaluation)
+            result["evaluation"] = {"episodes": self.train.eval_episodes, "greedy": True, **evaluation}
+        return result

@@ -1,0 +1,133 @@
+"""Child processes of a run: start, watch, restart with backoff within a budget, stop in order.
+
+Children run in their own sessions, so a Ctrl-C in the terminal reaches only the coordinator, which
+then stops them in a chosen order (actors, learner, replay): SIGTERM, then SIGKILL after a timeout.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import os
+import signal
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class ProcessSpec:
+    """One service process: its name (``actor0``, ``learner``, ``replay``), kind and command line."""
+
+    name: str
+    service: str
+    argv: tuple[str, ...]
+    log_path: Path
+    metrics_port: int
+    host: str = "127.0.0.1"
+
+
+@dataclass
+class ManagedProcess:
+    spec: ProcessSpec
+    popen: subprocess.Popen | None = None
+    restarts: int = 0
+    restart_at: float | None = None
+    exit_codes: list[int] = field(default_factory=list)
+    pids: list[int] = field(default_factory=list)
+    finished: bool = False
+    """Exited 0 on its own (e.g. an actor that reached --max-env-steps): not restarted."""
+
+
+class Supervisor:
+    """Starts the processes of ``specs``; ``poll()`` restarts crashed ones; ``stop()`` ends them all."""
+
+    def __init__(self, specs: list[ProcessSpec], restart_budget: int, restart_backoff_s: float,
+                 on_restart=None) -> None:  # noqa: ANN001 - callable(service name)
+        self.processes = {spec.name: ManagedProcess(spec) for spec in specs}
+        self.restart_budget = restart_budget
+        self.restart_backoff_s = restart_backoff_s
+        self.on_restart = on_restart
+
+    def start_all(self) -> None:
+        for managed in self.processes.values():
+            self._start(managed)
+
+    def _start(self, managed: ManagedProcess) -> None:
+        spec = managed.spec
+        spec.log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(spec.log_path, "ab") as log_file:
+            managed.popen = subprocess.Popen(list(spec.argv), stdout=log_file, stderr=subprocess.STDOUT,
+                                             stdin=subprocess.DEVNULL, start_new_session=True,
+                                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        managed.restart_at = None
+        managed.pids.append(managed.popen.pid)
+        log.info("started %s (pid %d): log %s", spec.name, managed.popen.pid, spec.log_path)
+
+    def poll(self) -> list[str]:
+        """Restart crashed processes whose backoff has passed; returns names that failed for good."""
+        now = time.monotonic()
+        failed = []
+        for managed in self.processes.values():
+            if managed.finished:
+                continue
+            code = managed.popen.poll() if managed.popen is not None else None
+            if code is not None and managed.restart_at is None:
+                managed.exit_codes.append(code)
+                if code == 0:
+                    managed.finished = True
+                    continue
+                if managed.restarts >= self.restart_budget:
+                    failed.append(managed.spec.name)
+                    continue
+                delay = self.restart_backoff_s * 2 ** managed.restarts
+                managed.restart_at = now + delay
+                log.warning("%s exited with %d; restart %d/%d in %.1f s", managed.spec.name, code,
+                            managed.restarts + 1, self.restart_budget, delay)
+            if managed.restart_at is not None and now >= managed.restart_at:
+                managed.restarts += 1
+                self._start(managed)
+                if self.on_restart is not None:
+                    self.on_restart(managed.spec.service)
+        return failed
+
+    def running(self) -> int:
+        return sum(m.popen is not None and m.popen.poll() is None for m in self.processes.values())
+
+    def stop(self, order: tuple[str, ...], timeout_s: float) -> None:
+        """SIGTERM the services of each kind in ``order`` (waiting for each kind), SIGKILL stragglers;
+        every child is gone when this returns."""
+        deadline = time.monotonic() + timeout_s
+        for service in order:
+            group = [m for m in self.processes.values() if m.spec.service == service]
+            for managed in group:
+                self._signal(managed, signal.SIGTERM)
+            per_kind = max(0.5, (deadline - time.monotonic()) / max(1, len(order)))
+            self._wait(group, time.monotonic() + per_kind)
+        leftover = list(self.processes.values())
+        self._wait(leftover, deadline)
+        for managed in leftover:
+            if managed.popen is not None and managed.popen.poll() is None:
+                log.warning("%s did not stop in time: SIGKILL", managed.spec.name)
+                self._signal(managed, signal.SIGKILL)
+                managed.popen.wait(timeout=5)
+        for managed in leftover:
+            if managed.popen is not None and managed.restart_at is None and not managed.finished:
+                managed.exit_codes.append(managed.popen.returncode)
+
+    @staticmethod
+    def _signal(managed: ManagedProcess, number: int) -> None:
+        if managed.popen is not None and managed.popen.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(managed.popen.pid, number)  # the child's session: it and anything it started
+
+    @staticmethod
+    def _wait(group: list[ManagedProcess], deadline: float) -> None:
+        for managed in group:
+            if managed.popen is None:
+                continue
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                managed.popen.wait(timeout=max(0.0, deadline - time.monotonic()))

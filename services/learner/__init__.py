@@ -1,0 +1,1 @@
+"""`dvc-learner`: takes batches from the replay, updates, publishes versioned weights, checkpoints."""

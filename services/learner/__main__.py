@@ -1,0 +1,3 @@
+from disastervc.services.learner.cli import main
+
+main()

@@ -1,0 +1,250 @@
+"""The learner process: asks the replay for batches (DEALER), updates the pure Learner, publishes
+versioned weights (PUB) every t_sync updates and re-publishes the latest for late joiners, syncs the
+target every t_tar (inside Learner), checkpoints every N updates and at shutdown, writes TensorBoard
+scalars, and resumes from its newest checkpoint.
+
+``ca2c`` is synchronous advantage actor-critic: with ``synchronous=True`` the learner steps its own
+envs with the current weights and updates on each fresh batch (no actors, no replay).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import zmq
+
+from disastervc.common.algos.batch import TrajectoryBatch
+from disastervc.common.algos.config import make_algo_config
+from disastervc.common.algos.learner import Learner
+from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.sim.batched import BatchedDisasterSim
+from disastervc.common.sim.scene import load_scene
+from disastervc.common.telemetry import metrics as catalogue
+from disastervc.common.telemetry.logging_setup import RateLimitedLogger
+from disastervc.common.telemetry.metrics import MetricsRegistry
+from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from disastervc.common.training.config import TrainConfig
+from disastervc.common.training.episodes import EpisodeTracker
+from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
+from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.schemas import batch_schema
+from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
+
+log = logging.getLogger(__name__)
+LOSS_TERMS = ("total_loss", "policy_loss", "value_loss", "entropy", "pc_loss")
+
+
+class LearnerService:
+    """Owns the sockets, checkpoints and scalars around one pure Learner."""
+
+    def __init__(self, train: TrainConfig, cluster: ClusterConfig, metrics: MetricsRegistry,
+                 synchronous: bool = False) -> None:
+        self.train = train
+        self.cluster = cluster
+        self.run_dir = Path(train.run_dir)
+        self.scene = load_scene(train.scene)
+        self.algo = make_algo_config(train.algo, **train.algo_overrides)
+        torch.set_num_threads(cluster.learner_threads or max(1, (os.cpu_count() or 1) - train.actors))
+        probe = BatchedDisasterSim(self.scene, n_envs=1, **train.sim_params)
+        self.obs_shape, self.n_uvs, self.action_dims = probe.obs_shape, probe.n_uvs, probe.action_dims
+        self.learner = Learner(self.algo, self.obs_shape, self.n_uvs, self.action_dims, device=train.device)
+        self.env_steps = 0
+        self.tracker = EpisodeTracker()
+        if train.resume:
+            self._resume()
+        self.synchronous = synchronous
+        self.context = zmq.Context.instance()
+        self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights)
+        self.dealer: zmq.Socket | None = None
+        self.sender = sender_id("learner")
+        self.seq = 0
+        self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
+        self.republish = RepublishTimer(cluster.republish_interval_s)
+        self.schema = batch_schema(self.obs_shape, self.n_uvs * 3)
+        self.rejections = RateLimitedLogger(log, interval_s=10.0)
+        self.last_checkpoint_update = self.learner.updates
+        self._metrics(metrics)
+
+    def _metrics(self, metrics: MetricsRegistry) -> None:
+        self.m_updates = metrics.create(catalogue.LEARNER_UPDATES)
+        self.m_updates.inc(self.learner.updates)  # resumed runs continue their count
+        self.m_transitions = metrics.create(catalogue.LEARNER_TRANSITIONS)
+        self.m_rate = metrics.create(catalogue.LEARNER_TRANSITIONS_RATE)
+        self.m_loss = metrics.create(catalogue.LEARNER_LOSS)
+        self.m_lag = metrics.create(catalogue.POLICY_LAG)
+        self.m_published = metrics.create(catalogue.WEIGHTS_PUBLISHED)
+        self.m_version = metrics.gauge("dvc_learner_weight_version", "Newest weight version published.")
+        self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.",
+                                          ("reason",))
+        self.m_batches = metrics.counter("dvc_learner_batches_received_total",
+                                         "Batches received from the replay, by the actor that made them.", ("actor",))
+        self.m_wait = metrics.counter("dvc_learner_wait_seconds_total", "Time spent waiting for batches.")
+        self.m_update_s = metrics.counter("dvc_learner_update_seconds_total", "Time spent in updates.")
+        self.m_checkpoints = metrics.counter("dvc_learner_checkpoints_total", "Checkpoints written.")
+        self.m_env_steps = metrics.create(catalogue.ENV_STEPS)  # synchronous mode only
+        self.m_episodes = metrics.create(catalogue.EPISODES)
+        self.m_episode = {name: metrics.create(spec) for name, spec in (
+            ("zeta", catalogue.EPISODE_ZETA), ("sigma", catalogue.EPISODE_SIGMA),
+            ("kappa", catalogue.EPISODE_KAPPA), ("xi", catalogue.EPISODE_XI))}
+
+    def _resume(self) -> None:
+        path = latest_checkpoint(self.run_dir / "checkpoints")
+        if path is None:
+            log.warning("--resume: no checkpoint in %s, starting fresh", self.run_dir / "checkpoints")
+            return
+        document = load_checkpoint(path, map_location=self.train.device)
+        self.learner.load_state_dict(document["learner"])
+        self.env_steps = int(document.get("env_steps", 0))
+        log.info("resumed from %s: update %d, weight version %d", path, self.learner.updates,
+                 self.learner.weight_version)
+
+    # -- weights ------------------------------------------------------------------------------------
+    def _publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
+        meta = {"version": version, "updates": self.learner.updates, "published_at": time.time()}
+        frames = encode("weights", weights, meta, self._next_seq(), self.sender)
+        send_message(self.pub, frames, zmq.NOBLOCK)
+        self.republish.mark()
+        self.m_version.set(version)
+
+    def _publish_if_due(self) -> None:
+        if self.learner.should_publish():
+            self.latest = self.learner.publish_weights()
+            self._publish(*self.latest)
+            self.m_published.inc()
+        elif self.republish.due():
+            self._publish(*self.latest)
+
+    def _next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    # -- the batch channel (Lazy Pirate: a silent replay gets a fresh socket and fresh requests) -------
+    def _open_dealer(self) -> None:
+        if self.dealer is not None:
+            self.dealer.close(linger=0)
+        self.dealer = make_socket(self.context, zmq.DEALER, self.cluster.sockets, connect=self.cluster.batches)
+        for _ in range(self.cluster.batch_prefetch):
+            self._request_batch()
+
+    def _request_batch(self) -> None:
+        assert self.dealer is not None
+        frames = encode("batch_request", {}, {"batch_size": self.algo.batch_size}, self._next_seq(), self.sender)
+        send_message(self.dealer, frames, zmq.NOBLOCK)
+
+    def _receive_batch(self, timeout_ms: int) -> TrajectoryBatch | None:
+        assert self.dealer is not None
+        frames = recv_message(self.dealer, timeout_ms, copy=False)
+        if frames is None:
+            return None
+        self._request_batch()  # keep the credit: one request out for every batch taken
+        try:
+            message = decode(frames, self.schema)
+            # decoded arrays are read-only views of the frames; torch wants memory it may write
+            arrays = {k: np.array(v) for k, v in message.arrays.items() if k != "uses"}
+            batch = TrajectoryBatch.from_arrays(arrays)
+            batch.validate(self.obs_shape, self.n_uvs * 3)
+        except ProtocolError as exc:
+            self.m_rejected.labels(reason=exc.reason).inc()
+            self.rejections.warning(exc.reason, "rejected a batch (%s): %s", exc.reason, exc.detail)
+            return None
+        except ValueError as exc:
+            self.m_rejected.labels(reason="invalid").inc()
+            self.rejections.warning("invalid", "rejected a batch: %s", exc)
+            return None
+        self.m_batches.labels(actor=str(message.meta.get("actor_id", "unknown"))).inc()
+        return batch
+
+    # -- the loop -------------------------------------------------------------------------------------
+    def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
+        self._publish(*self.latest)
+        log.info("learner %s on %s: weights on %s, batches from %s, update %d", self.algo.name,
+                 self.train.device, self.cluster.weights, self.cluster.batches, self.learner.updates)
+        with ScalarWriter(self.run_dir / "tb") as scalars:
+            try:
+                if self.synchronous:
+                    self._run_synchronous(stop, scalars)
+                else:
+                    self._run_from_replay(stop, scalars)
+            finally:
+                self.checkpoint()
+                self.pub.close(linger=0)
+                if self.dealer is not None:
+                    self.dealer.close(linger=0)
+
+    def _run_from_replay(self, stop, scalars: ScalarWriter) -> None:  # noqa: ANN001
+        self._open_dealer()
+        heartbeat = Heartbeat.from_config(self.cluster.sockets)
+        window_started, window_transitions = time.perf_counter(), 0
+        while not stop.is_set():
+            waited = time.perf_counter()
+            batch = self._receive_batch(timeout_ms=100)
+            self.m_wait.inc(time.perf_counter() - waited)
+            if batch is None:
+                if heartbeat.expired():
+                    log.warning("no batch for %.0f s: reconnecting to the replay at %s",
+                                heartbeat.interval_s * heartbeat.max_liveness, self.cluster.batches)
+                    self._open_dealer()
+                    heartbeat.beat()
+                self._publish_if_due()
+                continue
+            heartbeat.beat()
+            self._update(batch, scalars)
+            window_transitions += batch.n_transitions
+            elapsed = time.perf_counter() - window_started
+            if elapsed >= 5.0:
+                self.m_rate.set(window_transitions / elapsed)
+                window_started, window_transitions = time.perf_counter(), 0
+
+    def _run_synchronous(self, stop, scalars: ScalarWriter) -> None:  # noqa: ANN001
+        envs = BatchedDisasterSim(self.scene, n_envs=self.algo.sequences_per_batch, **self.train.sim_params)
+        policy = ActorPolicy(self.obs_shape, self.n_uvs, self.action_dims, self.algo)
+        policy.load_weights(*self.latest)
+        worker = RolloutWorker(envs, policy, self.algo.unroll_length, seed=self.train.seed)
+        while not stop.is_set():
+            batch, finished, _ = worker.collect()
+            self.env_steps += batch.n_transitions
+            self.m_env_steps.inc(batch.n_transitions)
+            self._record_episodes(finished)
+            self._update(batch, scalars)
+            policy.load_weights(self.learner.weight_version, self.learner.weights())
+
+    def _record_episodes(self, finished: list) -> None:
+        self.tracker.add(finished)
+        for episode in finished:
+            self.m_episodes.inc()
+            for name, gauge in self.m_episode.items():
+                gauge.set(getattr(episode, name))
+
+    def _update(self, batch: TrajectoryBatch, scalars: ScalarWriter) -> None:
+        started = time.perf_counter()
+        stats = stats_to_dict(self.learner.update(batch))
+        self.m_update_s.inc(time.perf_counter() - started)
+        self.m_updates.inc()
+        self.m_transitions.inc(batch.n_transitions)
+        for lag in self.learner.weight_version - batch.weight_version:
+            self.m_lag.observe(float(lag))
+        for term in LOSS_TERMS:
+            if term in stats:
+                self.m_loss.labels(term=term).set(stats[term])
+        if self.learner.updates % 10 == 0:
+            scalars.add_many("learner", stats, self.learner.updates)
+        self._publish_if_due()
+        if self.learner.updates - self.last_checkpoint_update >= self.train.checkpoint_every_updates:
+            self.checkpoint()
+
+    def checkpoint(self) -> Path:
+        payload = {"algo": self.algo.to_dict(), "learner": self.learner.state_dict(),
+                   "env_steps": self.env_steps, "episodes": self.tracker.episodes, "scene": self.scene.name}
+        path = save_checkpoint(self.run_dir / "checkpoints", self.learner.updates, payload)
+        self.last_checkpoint_update = self.learner.updates
+        self.m_checkpoints.inc()
+        log.info("checkpoint %s (update %d, weight version %d)", path, self.learner.updates,
+                 self.learner.weight_version)
+        return path

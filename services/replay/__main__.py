@@ -1,0 +1,3 @@
+from disastervc.services.replay.cli import main
+
+main()

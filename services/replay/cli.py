@@ -1,0 +1,42 @@
+"""`dvc-replay`: the RER service (binds --trajectories PULL and --batches ROUTER)."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import click
+
+from disastervc.common.algos.config import make_algo_config
+from disastervc.common.sim.batched import BatchedDisasterSim
+from disastervc.common.sim.scene import SceneError, load_scene
+from disastervc.services.options import service_options, split_flags
+from disastervc.services.replay.service import ReplayService
+from disastervc.services.runtime import StopSignal, load_settings, start_process
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@service_options
+@click.option("--bm", "b_M", type=click.IntRange(min=1), help="RER capacity b_M (default: the algorithm's).")
+@click.option("--bk", "b_K", type=click.IntRange(min=1), help="Uses per batch b_K (default: the algorithm's).")
+def main(config_file: Path | None, metrics_port: int | None, log_file: Path | None, b_M: int | None,
+         b_K: int | None, **flags: Any) -> None:
+    """Hold at most b_M trajectory batches and serve each to the learner at most b_K times."""
+    train_flags, cluster_flags = split_flags(flags)
+    settings = load_settings(config_file, train_flags, cluster_flags)
+    log, metrics = start_process("replay", log_file, metrics_port, settings.cluster.metrics_host)
+    try:
+        algo = make_algo_config(settings.train.algo, **settings.train.algo_overrides)
+        probe = BatchedDisasterSim(load_scene(settings.train.scene), n_envs=1, **settings.train.sim_params)
+    except (SceneError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
+                            probe.n_uvs * 3, metrics)
+    service.run(StopSignal().install())
+    metrics.stop()
+    sys.exit(0)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,161 @@
+"""The RER service: PULLs trajectory batches from actors, holds at most b_M, serves each at most b_K
+times to the learner by Algorithm 2 (the pure structure is RepetitiveReplay).
+
+The learner asks on a ROUTER socket (``batch_request``) and keeps requests outstanding; a request is
+answered the moment a batch is held, so the learner never waits while one is available. When the
+learner is slow, memory stays bounded: the RER evicts (counted as dropped) and the PULL socket's
+high-water mark pushes back on actors.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import zmq
+
+from disastervc.common.algos.batch import TrajectoryBatch
+from disastervc.common.algos.rer import RepetitiveReplay
+from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.telemetry import metrics as catalogue
+from disastervc.common.telemetry.logging_setup import RateLimitedLogger
+from disastervc.common.telemetry.metrics import MetricsRegistry
+from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.schemas import batch_request_schema, trajectory_schema
+from disastervc.common.wire.sockets import make_socket, recv_message, send_message
+
+log = logging.getLogger(__name__)
+DRAIN_PER_POLL = 16
+
+
+@dataclass
+class StoredBatch:
+    batch: TrajectoryBatch
+    actor_id: int
+    uses: int = 0
+
+
+class ReplayService:
+    """Owns the sockets around one RepetitiveReplay; ``run(stop)`` serves until ``stop.is_set()``."""
+
+    def __init__(self, cluster: ClusterConfig, capacity: int, max_uses: int, obs_shape: tuple[int, ...],
+                 n_action_components: int, metrics: MetricsRegistry) -> None:
+        self.cluster = cluster
+        self.obs_shape = tuple(obs_shape)
+        self.n_action_components = n_action_components
+        self.replay: RepetitiveReplay[StoredBatch] = RepetitiveReplay(capacity, max_uses)
+        self.context = zmq.Context.instance()
+        self.pull = make_socket(self.context, zmq.PULL, cluster.sockets, bind=cluster.trajectories)
+        self.router = make_socket(self.context, zmq.ROUTER, cluster.sockets, bind=cluster.batches)
+        self.waiting: deque[bytes] = deque()
+        self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components)
+        self.request_schema = batch_request_schema()
+        self.sender = sender_id("replay")
+        self.seq = 0
+        self.rejections = RateLimitedLogger(log, interval_s=10.0)
+        self._metrics(metrics)
+
+    def _metrics(self, metrics: MetricsRegistry) -> None:
+        self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
+        self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.", ("reason",))
+        self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
+        self.m_dropped_batches = metrics.counter(
+            "dvc_replay_batches_dropped_total", "Batches evicted before their b_K uses (learner too slow).")
+        self.m_dropped_transitions = metrics.counter(
+            "dvc_replay_transitions_dropped_total", "Transitions evicted before their b_K uses.")
+        self.m_occupancy = metrics.gauge("dvc_replay_occupancy_batches", "Batches the RER holds now.")
+        self.m_capacity = metrics.gauge("dvc_replay_capacity_batches", "RER capacity b_M.")
+        self.m_capacity.set(self.replay.capacity)
+        self.m_uses = metrics.histogram("dvc_replay_uses_per_batch", "Uses a batch had when it was served.",
+                                        buckets=tuple(float(k) for k in range(1, self.replay.max_uses + 1)))
+        self.m_waiting = metrics.gauge("dvc_replay_learner_requests_waiting", "Learner requests not yet answered.")
+
+    def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
+        poller = zmq.Poller()
+        poller.register(self.pull, zmq.POLLIN)
+        poller.register(self.router, zmq.POLLIN)
+        log.info("replay: trajectories on %s, batches on %s, b_M=%d b_K=%d", self.cluster.trajectories,
+                 self.cluster.batches, self.replay.capacity, self.replay.max_uses)
+        while not stop.is_set():
+            ready = dict(poller.poll(timeout=100))
+            if self.pull in ready:
+                self._drain_trajectories()
+            if self.router in ready:
+                self._drain_requests()
+            self._answer_requests()
+        self.close()
+
+    def _drain_trajectories(self) -> None:
+        for _ in range(DRAIN_PER_POLL):
+            frames = recv_message(self.pull, 0, copy=False)
+            if frames is None:
+                return
+            self._accept_trajectory(frames)
+
+    def _accept_trajectory(self, frames: list) -> None:
+        try:
+            message = decode(frames, self.trajectory_schema)
+            batch = TrajectoryBatch.from_arrays(message.arrays)
+            batch.validate(self.obs_shape, self.n_action_components)
+        except ProtocolError as exc:
+            self._reject(exc.reason, exc.detail)
+            return
+        except ValueError as exc:
+            self._reject("invalid", str(exc))
+            return
+        before = self.replay.dropped_transitions
+        before_batches = self.replay.dropped_batches
+        self.replay.add(StoredBatch(batch=batch, actor_id=int(message.meta["actor_id"])), batch.n_transitions)
+        self.m_received.inc()
+        self.m_dropped_transitions.inc(self.replay.dropped_transitions - before)
+        self.m_dropped_batches.inc(self.replay.dropped_batches - before_batches)
+        self.m_occupancy.set(self.replay.occupancy)
+
+    def _reject(self, reason: str, detail: str) -> None:
+        self.m_rejected.labels(reason=reason).inc()
+        self.rejections.warning(reason, "rejected a message (%s): %s", reason, detail)
+
+    def _drain_requests(self) -> None:
+        for _ in range(DRAIN_PER_POLL):
+            frames = recv_message(self.router, 0, copy=False)
+            if frames is None:
+                return
+            identity, body = frames[0], frames[1:]
+            try:
+                decode(body, self.request_schema)
+            except ProtocolError as exc:
+                self._reject(exc.reason, exc.detail)
+                continue
+            self.waiting.append(bytes(identity.buffer if hasattr(identity, "buffer") else identity))
+        self.m_waiting.set(len(self.waiting))
+
+    def _answer_requests(self) -> None:
+        while self.waiting and self.replay.occupancy:
+            stored = self.replay.sample()
+            if stored is None:
+                return
+            stored.uses += 1
+            identity = self.waiting.popleft()
+            arrays = stored.batch.arrays()
+            arrays["uses"] = np.full(stored.batch.n_sequences, stored.uses, dtype=np.int64)
+            frames = encode("batch", arrays, {"actor_id": stored.actor_id, "sent_at": time.time()},
+                            self._next_seq(), self.sender)
+            if send_message(self.router, [identity, *frames]):
+                self.m_served.inc()
+                self.m_uses.observe(stored.uses)
+            self.m_occupancy.set(self.replay.occupancy)
+            self.m_waiting.set(len(self.waiting))
+
+    def _next_seq(self) -> int:
+        self.seq += 1
+        return self.seq
+
+    def close(self) -> None:
+        self.pull.close(linger=0)
+        self.router.close(linger=0)
+        stats = self.replay.stats()
+        log.info("replay stopped: added %d, served %d, dropped %d batches (%d transitions)",
+                 stats.added_total, stats.served_total, stats.dropped_batches, stats.dropped_transitions)

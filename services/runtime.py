@@ -1,0 +1,84 @@
+"""The shell every service process shares: stop on SIGTERM / SIGINT, logging, the /metrics endpoint,
+and the resolved configuration from ``--config`` plus flags."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import click
+
+from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.config.loader import ConfigError, load_config_file
+from disastervc.common.telemetry.logging_setup import setup_logging
+from disastervc.common.telemetry.metrics import MetricsRegistry
+from disastervc.common.training.config import TrainConfig
+from disastervc.common.training.settings import resolve_train_config
+
+EXIT_OK = 0
+EXIT_USER_ERROR = 2
+EXIT_NO_WEIGHTS = 3
+
+
+@dataclass
+class ServiceSettings:
+    """What a service process runs with: the run's TrainConfig and the [cluster] table."""
+
+    train: TrainConfig
+    cluster: ClusterConfig
+
+
+def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster_flags: dict[str, Any]
+                  ) -> ServiceSettings:
+    """``--config`` then flags (None = unset) into validated settings; errors become ClickException."""
+    try:
+        document = load_config_file(config_file) if config_file else {}
+        train = resolve_train_config(config_file, train_flags, {}, {})
+        cluster_values = dict(document.get("cluster", {}))
+        cluster_values.update({k: v for k, v in cluster_flags.items() if v is not None})
+        cluster = ClusterConfig.from_dict(cluster_values, where=f"{config_file or 'flags'}: cluster")
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise click.ClickException(str(exc)) from None
+    return ServiceSettings(train=train, cluster=cluster)
+
+
+class StopSignal:
+    """Set by SIGTERM or SIGINT; services poll ``is_set()`` in their loops and shut down cleanly."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+        self.signal_name: str | None = None
+
+    def install(self) -> StopSignal:
+        for number in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(number, self._handle)
+        return self
+
+    def _handle(self, number: int, _frame: object) -> None:
+        self.signal_name = signal.Signals(number).name
+        self._event.set()
+
+    def set(self) -> None:
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    def wait(self, seconds: float) -> bool:
+        return self._event.wait(seconds)
+
+
+def start_process(service: str, log_file: Path | None, metrics_port: int | None, metrics_host: str
+                  ) -> tuple[logging.Logger, MetricsRegistry]:
+    """Logging to stderr (and ``log_file``), and the /metrics endpoint when a port is given."""
+    setup_logging(service, log_file)
+    log = logging.getLogger(f"disastervc.services.{service}")
+    metrics = MetricsRegistry(service)
+    if metrics_port is not None:
+        port = metrics.serve(metrics_port, host=metrics_host)
+        log.info("metrics on http://%s:%d/metrics", metrics_host, port)
+    return log, metrics

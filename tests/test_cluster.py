@@ -1,0 +1,163 @@
+"""The distributed service for real: separate OS processes, ZeroMQ over loopback TCP, Prometheus
+endpoints, checkpoints and TensorBoard files, on the tiny scene."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+from prometheus_client.parser import text_string_to_metric_families
+
+from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
+from disastervc.services.coordinator.cluster import free_port
+from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
+
+pytestmark = pytest.mark.slow
+PYTHON = sys.executable
+EXPECTED = {
+    "actor": {"dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
+              "dvc_actor_weight_version", "dvc_weight_broadcast_latency_seconds_count", "dvc_episode_xi"},
+    "learner": {"dvc_learner_updates_total", "dvc_learner_transitions_total", "dvc_learner_loss",
+                "dvc_learner_weight_version", "dvc_learner_policy_lag_versions_count",
+                "dvc_weights_published_total"},
+    "replay": {"dvc_trajectory_batches_received_total", "dvc_replay_batches_served_total",
+               "dvc_replay_occupancy_batches", "dvc_replay_uses_per_batch_count"},
+}
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    return True
+
+
+def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
+    run_dir = tmp_path / "run"
+    config = tmp_path / "cluster.toml"
+    # small actor batches, so that the learner keeps up with two actors on two cores
+    config.write_text("[train]\nenvs_per_actor = 2\n")
+    result = subprocess.run(
+        [PYTHON, "-m", "disastervc.services.coordinator", "up", "--config", str(config), "--scene", "tiny",
+         "--actors", "2", "--total-env-steps", "3600", "--run-dir", str(run_dir), "--eval-episodes", "2",
+         "--quiet"],
+        capture_output=True, text=True, timeout=240)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert f"run directory: {run_dir}" in result.stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["env_steps"] >= 3600 and summary["episodes"] >= 3600 // 60 - 4  # 4 envs, T = 60
+    assert summary["updates"] > 0 and summary["weight_version"] > 1
+    for key in ("zeta", "sigma", "kappa", "xi"):
+        assert 0.0 <= summary[key] <= 1.0 or key == "xi"
+    processes = summary["processes"]
+    # trajectories from both actors reached the learner
+    assert set(processes["learner"]["batches_by_actor"]) == {"0", "1"}
+    assert all(v > 0 for v in processes["learner"]["batches_by_actor"].values())
+    # every actor holds weights newer than the initial ones (version 1)
+    assert processes["actor0"]["weight_version"] > 1 and processes["actor1"]["weight_version"] > 1
+    # the replay reused batches, never more than b_K = 3 times
+    replay = parse_samples((run_dir / "metrics" / "replay.prom").read_text())
+    uses = {labels["le"]: value for labels, value in replay["dvc_replay_uses_per_batch_bucket"]}
+    assert uses["1.0"] < uses["3.0"] == total(replay, "dvc_replay_uses_per_batch_count")
+    # every /metrics text parses and holds the expected names
+    for name in ("actor0", "actor1", "learner", "replay"):
+        text = (run_dir / "metrics" / f"{name}.prom").read_text()
+        names = {s.name for family in text_string_to_metric_families(text) for s in family.samples}
+        assert EXPECTED[name.rstrip("01")] <= names, name
+    targets = json.loads((run_dir / "prometheus_targets.json").read_text())
+    assert {t["labels"]["process"] for t in targets} == {"actor0", "actor1", "learner", "replay", "coordinator"}
+    # checkpoint, TensorBoard, config
+    checkpoint = load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))
+    assert checkpoint["learner"]["counters"]["updates"] == summary["updates"]
+    assert list((run_dir / "tb").glob("events.out.tfevents.*"))
+    assert json.loads((run_dir / "config.json").read_text())["train"]["scene"] == "tiny"
+    # no process left running, and all stopped cleanly
+    for name, entry in processes.items():
+        assert entry["exit_codes"] == [0], name
+        assert not any(alive(pid) for pid in entry["pids"]), name
+
+
+def wait_for(predicate, timeout_s: float, what: str):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(0.5)
+    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def metric(port: int, name: str, **labels: str) -> float:
+    text = scrape_text("127.0.0.1", port)
+    return total(parse_samples(text), name, **labels) if text else -1.0
+
+
+class HandStarted:
+    """Services started one by one by their own commands, as a person would in three terminals."""
+
+    def __init__(self, tmp_path: Path) -> None:
+        self.run_dir = tmp_path / "run"
+        self.config = tmp_path / "cluster.toml"
+        self.endpoints = {name: f"tcp://127.0.0.1:{free_port()}" for name in ("trajectories", "batches", "weights")}
+        self.config.write_text(
+            '[train]\nscene = "tiny"\nalgo = "impact"\ncheckpoint_every_updates = 5\n'
+            f'run_dir = "{self.run_dir}"\n[algo]\nt_sync = 1\n'
+            '[cluster]\nrepublish_interval_s = 0.5\nweights_wait_s = 60.0\n')
+        self.processes: dict[str, subprocess.Popen] = {}
+        self.ports: dict[str, int] = {}
+
+    def start(self, name: str, module: str, *extra: str) -> None:
+        self.ports[name] = free_port()
+        flags = [f"--{k}={v}" for k, v in self.endpoints.items()]
+        self.processes[name] = subprocess.Popen(
+            [PYTHON, "-m", f"disastervc.services.{module}", "--config", str(self.config), *flags,
+             "--metrics-port", str(self.ports[name]), "--log-file", str(self.run_dir.parent / f"{name}.log"), *extra],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    def stop(self, name: str) -> int:
+        process = self.processes.pop(name)
+        process.send_signal(signal.SIGTERM)
+        return process.wait(timeout=30)
+
+    def stop_all(self) -> None:
+        for name in list(self.processes):
+            process = self.processes.pop(name)
+            process.kill()
+            process.wait(timeout=10)
+
+
+def test_services_by_hand_late_actor_and_learner_resume(tmp_path):
+    cluster = HandStarted(tmp_path)
+    try:
+        cluster.start("replay", "replay")
+        cluster.start("learner", "learner")
+        cluster.start("actor0", "actor", "--actor-id", "0", "--envs", "2")
+        wait_for(lambda: metric(cluster.ports["learner"], "dvc_learner_updates_total") >= 6, 120, "learner updates")
+        version = metric(cluster.ports["learner"], "dvc_learner_weight_version")
+        # an actor that starts after the last publish still gets the current weights
+        cluster.start("actor1", "actor", "--actor-id", "1", "--envs", "2")
+        wait_for(lambda: metric(cluster.ports["actor1"], "dvc_actor_weight_version") >= version, 90,
+                 "late actor weights")
+        assert metric(cluster.ports["actor1"], "dvc_trajectory_batches_sent_total") >= 0
+        # a learner restarted with --resume continues its update count and weight version
+        before = metric(cluster.ports["learner"], "dvc_learner_updates_total")
+        assert cluster.stop("learner") == 0
+        saved = load_checkpoint(latest_checkpoint(cluster.run_dir / "checkpoints"))["learner"]["counters"]
+        assert saved["updates"] >= before
+        cluster.start("learner", "learner", "--resume")
+        wait_for(lambda: metric(cluster.ports["learner"], "dvc_learner_updates_total") > saved["updates"], 120,
+                 "resumed learner updates")
+        assert metric(cluster.ports["learner"], "dvc_learner_weight_version") > saved["weight_version"]
+        for name in ("actor0", "actor1", "learner", "replay"):
+            assert cluster.stop(name) == 0, name
+    finally:
+        cluster.stop_all()
+    assert torch.load(latest_checkpoint(cluster.run_dir / "checkpoints"), weights_only=True)["format"]
