@@ -78,6 +78,8 @@ class ActorService:
         self.m_latency = metrics.create(catalogue.WEIGHT_BROADCAST_LATENCY)
         self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.",
                                           ("reason",))
+        self.m_blocked = metrics.counter("dvc_actor_send_blocked_total",
+                                         "Send attempts that timed out because the replay pushed back.")
         self.m_seconds = metrics.counter("dvc_actor_seconds_total", "Where the actor's time goes.", ("part",))
 
     # -- weights --------------------------------------------------------------------------------------
@@ -133,10 +135,10 @@ class ActorService:
                 encoded = time.perf_counter()
                 meta = {"actor_id": self.actor_id, "episodes": [_episode_meta(e) for e in finished]}
                 frames = encode("trajectory", batch.arrays(), meta, self._next_seq(), self.sender)
-                if send_message(self.push, frames):
+                if self._send(frames, stop):
                     self.m_sent.inc()
                 else:
-                    self.m_dropped.labels(reason="hwm").inc()
+                    self.m_dropped.labels(reason="stopped").inc()
                 done = time.perf_counter()
                 self.m_lag.set(self.newest_seen - self.policy.version)
                 self.m_seconds.labels(part="env").inc(timing.env_s)
@@ -146,6 +148,15 @@ class ActorService:
         finally:
             self.sub.close(linger=0)
             self.push.close(linger=0)
+
+    def _send(self, frames: list, stop) -> bool:  # noqa: ANN001
+        """Send, waiting while the replay pushes back (its queue is full); False only if stopped first.
+        Waiting here is the flow control that keeps actors from outrunning the learner."""
+        while not stop.is_set():
+            if send_message(self.push, frames):
+                return True
+            self.m_blocked.inc()
+        return False
 
     def _record_episodes(self, finished: list[FinishedEpisode]) -> None:
         for episode in finished:

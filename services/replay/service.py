@@ -3,8 +3,8 @@ times to the learner by Algorithm 2 (the pure structure is RepetitiveReplay).
 
 The learner asks on a ROUTER socket (``batch_request``) and keeps requests outstanding; a request is
 answered the moment a batch is held, so the learner never waits while one is available. When the
-learner is slow, memory stays bounded: the RER evicts (counted as dropped) and the PULL socket's
-high-water mark pushes back on actors.
+learner is slow, memory stays bounded: the replay stops reading while all b_M slots are held, so the
+PULL socket's high-water mark pushes back on the actors.
 """
 
 from __future__ import annotations
@@ -81,15 +81,24 @@ class ReplayService:
                  self.cluster.batches, self.replay.capacity, self.replay.max_uses)
         while not stop.is_set():
             ready = dict(poller.poll(timeout=100))
-            if self.pull in ready:
+            if self.pull in ready and self._has_room():
                 self._drain_trajectories()
             if self.router in ready:
                 self._drain_requests()
             self._answer_requests()
         self.close()
 
+    def _has_room(self) -> bool:
+        """Take a new batch only into a free slot (Algorithm 2: a batch is replaced once it reached b_K
+        uses). While every slot is held, new batches stay queued and the PULL high-water mark pushes
+        back on the actors, which then wait and leave the cores to the learner instead of having their
+        work thrown away."""
+        return self.replay.occupancy < self.replay.capacity
+
     def _drain_trajectories(self) -> None:
         for _ in range(DRAIN_PER_POLL):
+            if not self._has_room():
+                return
             frames = recv_message(self.pull, 0, copy=False)
             if frames is None:
                 return

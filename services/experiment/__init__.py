@@ -1,0 +1,1 @@
+"""`dvc-experiment`: the paper's experiments from the command line."""

@@ -1,0 +1,100 @@
+"""``dvc-experiment``: one of the paper's experiments (section 6) at a preset scale, with a report.
+
+Examples::
+
+    dvc-experiment main --preset smoke                 # all six algorithms, a minute on a laptop
+    dvc-experiment ablation --preset cpu --out results/ablation
+    dvc-experiment pois --preset paper --device cuda --jobs 4
+
+Writes OUT/report.md (our numbers beside the paper's), OUT/results.json (every number), PNG plots,
+and each training run under OUT/runs/.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+import tempfile
+from pathlib import Path
+
+import click
+import torch
+
+from disastervc.common.experiments.presets import EXPERIMENTS, PRESETS, Preset, get_preset
+from disastervc.common.experiments.runner import run_experiment
+
+
+def _check_device(device: str) -> str:
+    if not (device in ("cpu", "cuda") or (device.startswith("cuda:") and device[5:].isdigit())):
+        raise click.BadParameter(f"expected cpu, cuda or cuda:N, got {device!r}", param_hint="--device")
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise click.BadParameter(f"{device!r} asked for, but torch sees no CUDA device", param_hint="--device")
+    return device
+
+
+def _check_writable(out: Path) -> Path:
+    """Create ``out`` and write a probe file, so a bad folder fails now and not after hours of training."""
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        with tempfile.NamedTemporaryFile(dir=out, prefix=".write-test-"):
+            pass
+    except OSError as exc:
+        raise click.BadParameter(f"cannot write to {str(out)!r}: {exc.strerror or exc}", param_hint="--out") from None
+    return out
+
+
+def _resolve_preset(name: str, env_steps: int | None, eval_episodes: int | None) -> Preset:
+    preset = get_preset(name)
+    changes = {k: v for k, v in (("env_steps", env_steps), ("eval_episodes", eval_episodes)) if v is not None}
+    return preset.replace(**changes) if changes else preset
+
+
+def _command_line(experiment: str, preset: str, out: Path, device: str, seed: int, jobs: int,
+                  env_steps: int | None, eval_episodes: int | None) -> str:
+    """The full command, every option spelled out, so the report's line reproduces the run."""
+    words = ["dvc-experiment", experiment, "--preset", preset, "--out", str(out), "--device", device,
+             "--seed", str(seed), "--jobs", str(jobs)]
+    if env_steps is not None:
+        words += ["--env-steps", str(env_steps)]
+    if eval_episodes is not None:
+        words += ["--eval-episodes", str(eval_episodes)]
+    return shlex.join(words)
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("experiment", type=click.Choice(EXPERIMENTS))
+@click.option("--preset", "preset_name", type=click.Choice(tuple(PRESETS)), default="smoke", show_default=True,
+              help="Scale: smoke (minutes, CI), cpu (hours on a 2-core CPU), paper (the paper's; GPU).")
+@click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
+              help="Output folder (default experiments/EXPERIMENT-PRESET).")
+@click.option("--device", default="cpu", show_default=True, help="Learner and evaluation device: cpu, cuda, cuda:N.")
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Seed of every training run and of evaluation episode 0.")
+@click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
+              help="Runs at once, in worker processes (each gets cpu_count / jobs torch threads).")
+@click.option("--env-steps", type=click.IntRange(min=1), default=None,
+              help="Override the preset's env steps per training run.")
+@click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
+              help="Override the preset's evaluation episodes per run.")
+@click.option("--train-progress/--no-train-progress", default=None,
+              help="Draw each trainer's own progress bar (default: the preset's choice).")
+def main(experiment: str, preset_name: str, out: Path | None, device: str, seed: int, jobs: int,
+         env_steps: int | None, eval_episodes: int | None, train_progress: bool | None) -> None:
+    """Run EXPERIMENT (main, ablation, heads-bk, pois, uvs or snr) and write its report."""
+    device = _check_device(device)
+    out = _check_writable(out if out is not None else Path("experiments") / f"{experiment}-{preset_name}")
+    try:
+        preset = _resolve_preset(preset_name, env_steps, eval_episodes)
+    except ValueError as exc:
+        raise click.UsageError(str(exc)) from None
+    command = _command_line(experiment, preset_name, out, device, seed, jobs, env_steps, eval_episodes)
+    click.echo(f"{command}\n", err=True)
+    result = run_experiment(experiment, preset, out, device=device, seed=seed, jobs=jobs, command=command,
+                            log=lambda line: click.echo(line, err=True), show_progress=train_progress)
+    click.echo(f"{experiment} ({preset.name}): {len(result.runs)} runs in {result.wall_s:.1f} s")
+    for name in ("report.md", "results.json"):
+        click.echo(f"wrote {out / name}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
