@@ -2,6 +2,10 @@
 merely writing the observation array. Prints a table beside the targets, a cProfile of the hottest
 functions, and writes the figures to bench/results_sim.json.
 
+Rates are per wall-clock second and, in brackets, per second of this process's CPU time: on a
+machine shared with other jobs the wall-clock figure drops while the CPU figure stays close to
+what an idle core gives.
+
     .venv/bin/python bench/bench_sim.py            # full run, about 10 s
     .venv/bin/python bench/bench_sim.py --quick    # a few seconds, for a smoke check
 """
@@ -63,28 +67,31 @@ def _single_loop(env: DisasterSimEnv, actions: np.ndarray) -> None:
             env.reset()
 
 
-def bench_single(config: BenchConfig) -> float:
-    """Steps per second of one raw DisasterSimEnv (no gym.make wrappers), random actions, obs included."""
+def _rates(run: Any, count: int) -> tuple[float, float]:
+    """``count / seconds`` of ``run()`` by the wall clock and by this process's CPU time."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    run()
+    return count / (time.perf_counter() - wall), count / (time.process_time() - cpu)
+
+
+def bench_single(config: BenchConfig) -> tuple[float, float]:
+    """Steps per second (wall, CPU) of one raw DisasterSimEnv (no gym.make wrappers), random actions,
+    obs included."""
     env = DisasterSimEnv(config.scene)
     rng = np.random.default_rng(config.seed)
     actions = rng.integers(0, env.action_space.nvec, size=(config.single_steps, len(env.action_space.nvec)))
     _single_loop(env, actions[: min(100, len(actions))])  # warm caches and lazy imports
-    start = time.perf_counter()
-    _single_loop(env, actions)
-    return config.single_steps / (time.perf_counter() - start)
+    return _rates(lambda: _single_loop(env, actions), config.single_steps)
 
 
-def bench_batched(config: BenchConfig, n_envs: int) -> float:
-    """Env-steps per second of BatchedDisasterSim(copy=False) with random actions."""
+def bench_batched(config: BenchConfig, n_envs: int) -> tuple[float, float]:
+    """Env-steps per second (wall, CPU) of BatchedDisasterSim(copy=False) with random actions."""
     sim = BatchedDisasterSim(config.scene, n_envs=n_envs, copy=False)
     sim.reset(seed=config.seed)
     actions = [sim.sample_actions() for _ in range(config.batched_steps)]
     for action in actions[:10]:
         sim.step(action)
-    start = time.perf_counter()
-    for action in actions:
-        sim.step(action)
-    return n_envs * config.batched_steps / (time.perf_counter() - start)
+    return _rates(lambda: [sim.step(action) for action in actions], n_envs * config.batched_steps)
 
 
 def bench_copy(config: BenchConfig, obs_shape: tuple[int, ...], n_envs: int) -> float:
@@ -110,6 +117,14 @@ def profile_top(run: Any, limit: int = 12) -> list[dict[str, Any]]:
             for (file, line, name), (_, calls, own, cumulative, _) in rows]
 
 
+def _wall_and_cpu(key: str, rates: Any) -> dict[str, Any]:
+    """{key: wall rate(s), key with _cpu: CPU rate(s)} from a (wall, cpu) pair or a dict of pairs."""
+    if isinstance(rates, dict):
+        return {key: {n: wall for n, (wall, _) in rates.items()},
+                f"{key}_cpu": {n: cpu for n, (_, cpu) in rates.items()}}
+    return {key: rates[0], f"{key}_cpu": rates[1]}
+
+
 def run_benchmarks(config: BenchConfig) -> dict[str, Any]:
     """Every figure of the benchmark as a plain dict (the content of results_sim.json)."""
     probe = DisasterSimEnv(config.scene)
@@ -127,8 +142,8 @@ def run_benchmarks(config: BenchConfig) -> dict[str, Any]:
                   "obs_shape": list(obs_shape)},
         "machine": {"python": platform.python_version(), "numpy": np.__version__,
                     "processor": platform.machine(), "threads": os.environ["OMP_NUM_THREADS"]},
-        "single_env_steps_per_s": bench_single(config),
-        "batched_env_steps_per_s": {str(n): bench_batched(config, n) for n in config.batch_sizes},
+        **_wall_and_cpu("single_env_steps_per_s", bench_single(config)),
+        **_wall_and_cpu("batched_env_steps_per_s", {str(n): bench_batched(config, n) for n in config.batch_sizes}),
         "obs_copy_per_s": {"1": bench_copy(config, obs_shape, 1),
                            **{str(n): bench_copy(config, obs_shape, n) for n in config.batch_sizes}},
         "targets": {"single_env_steps_per_s": TARGET_SINGLE_STEPS_PER_S,
@@ -141,16 +156,19 @@ def run_benchmarks(config: BenchConfig) -> dict[str, Any]:
 def format_report(results: dict[str, Any]) -> str:
     lines = [f"DisasterSim throughput, scene {results['scene']['name']} (U={results['scene']['n_uvs']}, "
              f"P={results['scene']['n_pois']}, obs {tuple(results['scene']['obs_shape'])}), one core",
-             f"{'measurement':44s} {'per second':>12s} {'target':>10s} {'ratio':>7s}"]
+             f"{'measurement':44s} {'per second':>12s} {'(per CPU s)':>12s} {'target':>10s} {'ratio':>7s}"]
 
-    def row(label: str, value: float, target: float | None = None) -> None:
+    def row(label: str, value: float, cpu: float | None = None, target: float | None = None) -> None:
+        cpu_text = f"({cpu:,.0f})" if cpu is not None else ""
         ratio = f"{value / target:7.2f}" if target else ""
-        lines.append(f"{label:44s} {value:12,.0f} {target or 0:10,.0f} {ratio}" if target
+        lines.append(f"{label:44s} {value:12,.0f} {cpu_text:>12s} {target or 0:10,.0f} {ratio}" if target
                      else f"{label:44s} {value:12,.0f}")
 
-    row("DisasterSimEnv steps", results["single_env_steps_per_s"], TARGET_SINGLE_STEPS_PER_S)
+    row("DisasterSimEnv steps", results["single_env_steps_per_s"], results["single_env_steps_per_s_cpu"],
+        TARGET_SINGLE_STEPS_PER_S)
     for n, value in results["batched_env_steps_per_s"].items():
-        row(f"BatchedDisasterSim N={n} env-steps", value, TARGET_BATCHED_ENV_STEPS_PER_S)
+        row(f"BatchedDisasterSim N={n} env-steps", value, results["batched_env_steps_per_s_cpu"][n],
+            TARGET_BATCHED_ENV_STEPS_PER_S)
     for n, value in results["obs_copy_per_s"].items():
         row(f"np.copyto of the obs, N={n} (obs written)", value)
     for key, title in (("profile_single", "cProfile, one env"), ("profile_batched", "cProfile, batched")):

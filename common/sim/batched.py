@@ -71,7 +71,8 @@ class BatchedDisasterSim:
     ``reset(seed) -> obs (N, 2, Z, X, Y) float32``;
     ``step(actions (N, U*3) or (N, U, 3) int) -> (obs, rewards (N,), terminated (N,), truncated (N,),
     BatchStepInfo)``. Observations are written into one preallocated buffer; with ``copy=False`` the
-    buffer itself is returned (it is overwritten by the next ``reset``/``step``), otherwise a copy.
+    buffer itself is returned (it is overwritten by the next ``reset``/``step``, and must be treated as
+    read-only: the next step updates only the cubes that changed), otherwise a copy.
     The dynamics have no randomness, so ``seed`` only seeds ``np_random`` and the action space.
     """
 

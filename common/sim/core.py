@@ -71,6 +71,13 @@ class SimCore:
         self.poi_collected_mbit = np.zeros(shape_np)
         self.poi_dropped_mbit = np.zeros(shape_np)
         self.slot = np.zeros(n_envs, dtype=np.int64)
+        self._action_weights = np.array([params.n_azimuth * params.n_distance, params.n_distance, 1])
+        # a move goes at most l_max_m along an axis; the 1 m margin covers the rounding of start + move
+        self._obstacles = (physics.ObstacleColumns.build(
+            scene.obstacle_min_m, scene.obstacle_max_m, scene.workzone_m, float(self.move_length_m.max()) + 1.0)
+            if scene.obstacle_min_m.shape[0] else None)
+        self._poi_axes_m = np.ascontiguousarray(scene.poi_position_m.T)
+        self._kappa = np.zeros(n_envs)  # eq 6 on the current state: step computes it for eq 9 anyway
         self.reset(np.ones(n_envs, dtype=bool))
 
     def reset(self, which: np.ndarray) -> None:
@@ -83,11 +90,11 @@ class SimCore:
         self.poi_collected_mbit[which] = 0.0
         self.poi_dropped_mbit[which] = 0.0
         self.slot[which] = 0
+        self._kappa = np.where(which, 0.0, self._kappa)  # a new array: metrics() handed out the old one
 
     def action_index(self, actions: np.ndarray) -> np.ndarray:
         """(N, U, 3) (polar, azimuth, distance) indices -> (N, U) rows of the move table."""
-        p = self.params
-        return (actions[..., 0] * p.n_azimuth + actions[..., 1]) * p.n_distance + actions[..., 2]
+        return actions @ self._action_weights  # (polar * n_azimuth + azimuth) * n_distance + distance
 
     def step(self, actions: np.ndarray) -> SlotResult:
         """One slot for every env: move, then collect (section 3.1), then score (eq 9).
@@ -100,33 +107,31 @@ class SimCore:
         move = self.action_index(actions)
         target = self.uv_position_m + self.move_displacement_m[move]
         length = self.move_length_m[move]
-        refused = ~physics.inside_workzone(target, self.scene.workzone_m) | physics.segment_hits_boxes(
-            self.uv_position_m, target, self.scene.obstacle_min_m, self.scene.obstacle_max_m)
-        blocked = refused & (length > 0.0) & ~self.uv_depleted
+        refused = ~physics.inside_workzone(target, self.scene.workzone_m)
+        if self._obstacles is not None:
+            refused |= self._obstacles.hits(self.uv_position_m, target)
+        alive = ~self.uv_depleted
+        blocked = refused & (length > 0.0) & alive
         flown_m = np.where(refused, 0.0, length)
         collect_s = p.tau_s - flown_m / p.speed_mps
         cost_kj = p.beta1_kj_per_m * flown_m + p.beta2_kj_per_s * collect_s
-        newly_depleted = ~self.uv_depleted & (self.uv_energy_kj + ENERGY_TOLERANCE_KJ < cost_kj)
+        newly_depleted = alive & (self.uv_energy_kj + ENERGY_TOLERANCE_KJ < cost_kj)
         self.uv_depleted |= newly_depleted
-        active = ~self.uv_depleted
+        active = alive & ~newly_depleted
         spent_kj = np.where(active, cost_kj, 0.0)
         self.uv_energy_kj -= spent_kj
         self.uv_energy_used_kj += spent_kj
-        moves = active & ~refused
-        self.uv_position_m[moves] = target[moves]
+        np.copyto(self.uv_position_m, target, where=(active & ~refused)[..., None])
 
-        collected = np.zeros((self.n_envs, self.n_uvs))
-        dropped = np.zeros((self.n_envs, self.n_uvs))
-        for uv in range(self.n_uvs):  # index order: an earlier UV empties a shared PoI first
-            collected[:, uv], dropped[:, uv], _ = physics.collect_one_uv(
-                self.uv_position_m[:, uv], collect_s[:, uv], active[:, uv], self.scene.poi_position_m,
-                self.poi_remaining_mbit, self.poi_collected_mbit, self.poi_dropped_mbit, p)
+        collected, dropped = physics.collect_all_uvs(
+            self.uv_position_m, collect_s, active, self.scene.poi_position_m, self.poi_remaining_mbit,
+            self.poi_collected_mbit, self.poi_dropped_mbit, p, self._poi_axes_m)
 
-        kappa_t = physics.jain_index(self.poi_collected_mbit / self.scene.poi_data_mbit)
+        self._kappa = kappa_t = physics.jain_index(self.poi_collected_mbit / self.scene.poi_data_mbit)
         efficiency = self._efficiency_term(collected, dropped, spent_kj) * kappa_t
-        penalty = p.penalty * (blocked.sum(axis=1) + newly_depleted.sum(axis=1))
+        penalty = p.penalty * (np.add.reduce(blocked, axis=1) + np.add.reduce(newly_depleted, axis=1))
         self.slot += 1
-        terminated = self.uv_depleted.all(axis=1)
+        terminated = np.logical_and.reduce(self.uv_depleted, axis=1)
         truncated = (self.slot >= p.T) & ~terminated
         return SlotResult(reward=efficiency - penalty, reward_efficiency=efficiency, reward_penalty=penalty,
                           collected_mbit=collected, dropped_mbit=dropped, energy_kj=spent_kj, blocked=blocked,
@@ -137,23 +142,26 @@ class SimCore:
         """(1/U) sum_u d_t^u / e_t^u * (1 - d_t-^u / (d_t^u + d_t-^u)) of eq 9; a UV that spent no
         energy or moved no data contributes 0."""
         moved = collected + dropped
-        with np.errstate(invalid="ignore", divide="ignore"):
-            per_uv = np.where((energy > 0) & (moved > 0),
-                              collected / np.where(energy > 0, energy, 1.0)
-                              * (1.0 - dropped / np.where(moved > 0, moved, 1.0)), 0.0)
-        return per_uv.mean(axis=1)
+        paid, moving = energy > 0, moved > 0
+        per_uv = np.where(paid & moving, collected / np.where(paid, energy, 1.0)
+                          * (1.0 - dropped / np.where(moving, moved, 1.0)), 0.0)
+        return np.add.reduce(per_uv, axis=1) / per_uv.shape[1]  # what .mean(axis=1) computes
 
     def metrics(self) -> EpisodeMetrics:
-        """Eqs 4-7 on the episode so far: zeta, sigma, kappa (Jain over collected fractions), xi."""
-        collected = self.poi_collected_mbit.sum(axis=1)
-        dropped = self.poi_dropped_mbit.sum(axis=1)
+        """Eqs 4-7 on the episode so far: zeta, sigma, kappa (Jain over collected fractions), xi.
+
+        kappa is the one ``step`` computed for eq 9 (``reset`` zeroes it), so code that writes into
+        ``poi_collected_mbit`` directly gets the kappa of the last step."""
+        collected = np.add.reduce(self.poi_collected_mbit, axis=1)
+        dropped = np.add.reduce(self.poi_dropped_mbit, axis=1)
         moved = collected + dropped
-        energy = self.uv_energy_used_kj.sum(axis=1)
+        energy = np.add.reduce(self.uv_energy_used_kj, axis=1)
         zeta = collected / self.total_data_mbit
-        sigma = np.divide(dropped, moved, out=np.zeros_like(moved), where=moved > 0)
-        kappa = physics.jain_index(self.poi_collected_mbit / self.scene.poi_data_mbit)
+        moving, paid = moved > 0, energy > 0
+        sigma = np.where(moving, dropped / np.where(moving, moved, 1.0), 0.0)
+        kappa = self._kappa
         numerator = zeta * self.total_data_mbit * (1.0 - sigma) * kappa
-        xi = np.divide(numerator, energy, out=np.zeros_like(energy), where=energy > 0)
+        xi = np.where(paid, numerator / np.where(paid, energy, 1.0), 0.0)
         return EpisodeMetrics(zeta=zeta, sigma=sigma, kappa=kappa, xi=xi, energy_kj=energy,
                               collected_mbit=collected, dropped_mbit=dropped)
 

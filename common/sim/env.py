@@ -117,6 +117,7 @@ class DisasterSimEnv(gym.Env):
         self._core = SimCore(self.scene, self.params, n_envs=1)
         self.observation_space = observation_space_for(self._core)
         self.action_space = action_space_for(self._core)
+        self._action_high = self.action_space.nvec.copy()
         self._obs = np.zeros((1, *self._core.observation.shape), dtype=np.float32)
         self.trajectory_m: list[np.ndarray] = []
 
@@ -132,10 +133,11 @@ class DisasterSimEnv(gym.Env):
         return self._observe(), info_from(self._core, self._core.metrics(), 0, None)
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        triples = np.asarray(action, dtype=np.int64).reshape(1, self._core.n_uvs, 3)
-        if not self.action_space.contains(triples.reshape(-1)):
+        flat = np.asarray(action, dtype=np.int64).reshape(-1)
+        # what action_space.contains checks, without its per-call overhead
+        if flat.shape != self._action_high.shape or ((flat < 0) | (flat >= self._action_high)).any():
             raise ValueError(f"action {np.asarray(action).tolist()} is outside {self.action_space}")
-        slot = self._core.step(triples)
+        slot = self._core.step(flat.reshape(1, self._core.n_uvs, 3))
         self.trajectory_m.append(self._core.uv_position_m[0].copy())
         info = info_from(self._core, self._core.metrics(), 0, slot)
         return (self._observe(), float(slot.reward[0]), bool(slot.terminated[0]), bool(slot.truncated[0]),

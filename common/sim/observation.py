@@ -15,6 +15,8 @@ channel   value in a cube
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from disastervc.common.sim.scene import Scene
@@ -55,7 +57,13 @@ def obstacle_grid(scene: Scene) -> np.ndarray:
 
 
 class ObservationWriter:
-    """Writes observations of N envs of one scene into a (N, 2, z, x, y) float32 array."""
+    """Writes observations of N envs of one scene into a (N, 2, z, x, y) float32 array.
+
+    :meth:`write` updates the array it wrote last time in place: it rewrites the cubes the UVs were
+    in and are in, and the PoI cubes whose sum changed, each with its current value, equal bit for bit
+    to the dense encoding (:meth:`write_dense`). It therefore expects nobody else to write into that
+    array between calls; given another array (or after :meth:`forget`) it starts from scratch.
+    """
 
     def __init__(self, scene: Scene) -> None:
         self.shape_zxy = grid_shape(scene.workzone_m)
@@ -63,14 +71,75 @@ class ObservationWriter:
         self.static_channel0 = obstacle_grid(scene).reshape(-1)
         self.poi_cells = cube_index(scene.poi_position_m, self.shape_zxy)
         self.poi_initial_mbit = scene.poi_data_mbit
+        # channel 1 as sums over the M distinct PoI cubes, indexed by "slot" instead of cube
+        self.poi_cube_list, self.poi_slot = np.unique(self.poi_cells, return_inverse=True)
+        self._cube_slot = np.full(self.cells, -1, dtype=np.int64)
+        self._cube_slot[self.poi_cube_list] = np.arange(self.poi_cube_list.size)
+        nz, nx, ny = self.shape_zxy
+        self._cube_high = np.array([nx - 1, ny - 1, nz - 1])
+        self._cube_stride = np.array([ny, 1, nx * ny])  # flat = (iz * nx + ix) * ny + iy
+        self._layout: _Layout | None = None
+        self.forget()
 
     @property
     def shape(self) -> tuple[int, int, int, int]:
         return (2, *self.shape_zxy)
 
+    def forget(self) -> None:
+        """Make the next :meth:`write` rewrite its whole array."""
+        self._target: np.ndarray | None = None
+        self._uv_cubes: np.ndarray | None = None  # (N, U) cubes the UVs were in
+        self._uv_bins: np.ndarray | None = None  # (N, U) their bins (the empty bin if no PoI there)
+        self._poi_sums: np.ndarray | None = None  # (N * M,) channel 1 of the PoI cubes as written
+
+    def uv_cubes(self, uv_position_m: np.ndarray) -> np.ndarray:
+        """:func:`cube_index` of the UV positions (N, U, 3) -> (N, U)."""
+        index = (uv_position_m // CUBE_M).astype(np.int64)
+        return np.minimum(np.maximum(index, 0), self._cube_high) @ self._cube_stride
+
     def write(self, out: np.ndarray, uv_position_m: np.ndarray, uv_energy_fraction: np.ndarray,
               poi_remaining_mbit: np.ndarray) -> None:
-        """out: (N, 2, z, x, y); uv_position_m: (N, U, 3); fractions (N, U); remaining (N, P)."""
+        """out: (N, 2, z, x, y) C-contiguous; uv_position_m: (N, U, 3); fractions (N, U); remaining (N, P)."""
+        n_envs, n_uvs = uv_energy_fraction.shape
+        if not out.flags.c_contiguous:  # reshape(-1) would be a copy
+            self.write_dense(out, uv_position_m, uv_energy_fraction, poi_remaining_mbit)
+            return
+        layout = self._layout_for(n_envs, n_uvs)
+        flat = out.reshape(-1)
+        cubes = self.uv_cubes(uv_position_m)
+        if out is not self._target or self._uv_cubes is None or self._uv_cubes.shape != cubes.shape:
+            self.forget()
+            out.reshape(n_envs, 2, self.cells)[:, 0] = self.static_channel0
+            out.reshape(n_envs, 2, self.cells)[:, 1] = 0.0
+        same = cubes[:, :, None] == cubes[:, None, :]  # (N, U, U): UVs sharing a cube
+        # channel 0: static part, plus UV_VALUE per UV in the cube (small multiples of 0.5: exact)
+        if self._uv_cubes is not None:
+            flat[self._uv_cubes + layout.channel0] = self.static_channel0[self._uv_cubes]
+        flat[cubes + layout.channel0] = self.static_channel0[cubes] + UV_VALUE * np.add.reduce(same, axis=-1)
+        # channel 1: one bincount over (PoI slots, one bin per UV cube without PoIs, an empty bin), fed
+        # in the dense encoding's order (PoIs by index, then UVs by index), so the float sums are equal
+        slot = self._cube_slot[cubes]
+        poi_cube = slot >= 0
+        bins = np.where(poi_cube, slot, layout.n_slots + same.argmax(axis=-1)) + layout.env_bins
+        sums = np.bincount(np.concatenate([layout.poi_bins, bins.reshape(-1)]),
+                           weights=np.concatenate([(poi_remaining_mbit / self.poi_initial_mbit).reshape(-1),
+                                                   uv_energy_fraction.reshape(-1)]),
+                           minlength=layout.n_bins)
+        poi_sums = sums[layout.poi_sums]
+        if self._poi_sums is None:
+            flat[layout.poi_targets] = poi_sums
+        else:
+            changed = np.flatnonzero(poi_sums != self._poi_sums)
+            flat[layout.poi_targets[changed]] = poi_sums[changed]
+        if self._uv_bins is not None:  # the cubes just left: their PoI sum now, or 0
+            flat[self._uv_cubes + layout.channel1] = sums[self._uv_bins]
+        flat[cubes + layout.channel1] = sums[bins]
+        self._target, self._uv_cubes, self._poi_sums = out, cubes, poi_sums
+        self._uv_bins = np.where(poi_cube, bins, layout.empty_bins)
+
+    def write_dense(self, out: np.ndarray, uv_position_m: np.ndarray, uv_energy_fraction: np.ndarray,
+                    poi_remaining_mbit: np.ndarray) -> None:
+        """The encoding from scratch over the whole grid (the reference for :meth:`write`)."""
         n_envs = out.shape[0]
         flat = out.reshape(n_envs, 2, self.cells)
         flat[:, 0, :] = self.static_channel0
@@ -85,3 +154,40 @@ class ObservationWriter:
         weights = np.concatenate([poi_fraction.reshape(-1), uv_energy_fraction.reshape(-1)])
         flat[:, 1, :] = np.bincount(targets, weights=weights, minlength=n_envs * self.cells).reshape(
             n_envs, self.cells)
+        if out is self._target:
+            self.forget()
+
+    def _layout_for(self, n_envs: int, n_uvs: int) -> _Layout:
+        layout = self._layout
+        if layout is None or layout.n_envs != n_envs or layout.n_uvs != n_uvs:
+            layout = self._layout = _Layout.build(self, n_envs, n_uvs)
+        return layout
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Flat index arrays of :meth:`ObservationWriter.write` for N envs of U UVs."""
+
+    n_envs: int
+    n_uvs: int
+    n_slots: int  # M distinct PoI cubes
+    n_bins: int  # N * (M + U + 1)
+    channel0: np.ndarray  # (N, 1) flat offset of each env's channel 0
+    channel1: np.ndarray  # (N, 1) same for channel 1
+    env_bins: np.ndarray  # (N, 1) first bin of each env
+    empty_bins: np.ndarray  # (N, 1) each env's bin that nothing is added to
+    poi_bins: np.ndarray  # (N * P,) bin of each PoI of each env
+    poi_targets: np.ndarray  # (N * M,) flat index of each env's PoI cubes in channel 1
+    poi_sums: np.ndarray  # (N * M,) their bins
+
+    @classmethod
+    def build(cls, writer: ObservationWriter, n_envs: int, n_uvs: int) -> _Layout:
+        n_slots = writer.poi_cube_list.size
+        env = np.arange(n_envs)[:, None]
+        width = n_slots + n_uvs + 1
+        channel0 = env * (2 * writer.cells)
+        return cls(n_envs=n_envs, n_uvs=n_uvs, n_slots=n_slots, n_bins=n_envs * width, channel0=channel0,
+                   channel1=channel0 + writer.cells, env_bins=env * width, empty_bins=env * width + width - 1,
+                   poi_bins=(writer.poi_slot[None, :] + env * width).reshape(-1),
+                   poi_targets=(writer.poi_cube_list[None, :] + channel0 + writer.cells).reshape(-1),
+                   poi_sums=(np.arange(n_slots)[None, :] + env * width).reshape(-1))
