@@ -71,9 +71,9 @@ def test_observation_encodes_obstacles_uvs_energy_and_data():
     pois_at_start = np.sum(cube_index(env.scene.poi_position_m, shape) == start_cell)
     assert channel1[start_cell] == pytest.approx(2.0 + pois_at_start)
     assert channel1.sum() == pytest.approx(2.0 + env.scene.n_pois)
-    # after a slot the data part shrinks by what was collected and dropped
+    # after a slot the data part shrinks by what was collected
     obs, *_ , info = env.step(env.action_space.sample() * 0)
-    taken = (info["collected_mbit"] + info["dropped_mbit"]) / 10.0
+    taken = info["collected_mbit"] / 10.0  # dropped data stays at the PoIs
     energy = info["uv_energy_remaining_kj"].sum() / env.params.e0_kj
     assert obs[1].sum() == pytest.approx(energy + env.scene.n_pois - taken, rel=1e-5)
 

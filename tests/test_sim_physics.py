@@ -66,6 +66,21 @@ def test_a_link_below_threshold_drops_what_it_would_have_sent():
     assert info["dropped_mbit"] == pytest.approx(hand_rate_mbit_s(snr) * 20.0, rel=1e-9)
     assert info["sigma"] == 1.0 and info["kappa"] == 0.0 and info["xi"] == 0.0
     assert reward == 0.0
+    # the failed upload is counted as dropped, but the PoI keeps its data for a better link later
+    assert env.core.poi_remaining_mbit[0, 0] == 1e5
+    *_, info = env.step(HOVER)
+    assert info["dropped_mbit"] == pytest.approx(2 * hand_rate_mbit_s(snr) * 20.0, rel=1e-9)
+
+
+def test_dropped_data_can_still_be_collected_from_closer():
+    env = DisasterSimEnv(make_scene([((700, 300, 0), 10.0)], [(600, 300, 20)]))
+    env.reset(seed=0)
+    *_, info = env.step(HOVER)  # 100 m away at a low angle: everything it would send is lost
+    assert info["dropped_mbit"] == pytest.approx(10.0) and info["collected_mbit"] == 0.0
+    *_, info = env.step([2, 4, 4])  # fly 100 m along +x to hover 20 m above it
+    assert info["collected_mbit"] == pytest.approx(10.0)
+    assert info["zeta"] == pytest.approx(1.0)
+    assert info["sigma"] == pytest.approx(0.5)  # eq 5: dropped / (collected + dropped)
 
 
 def test_a_slanted_link_uses_the_elevation_in_degrees():
@@ -185,8 +200,9 @@ def test_long_random_episodes_conserve_data_and_keep_metric_identities():
         _, reward, terminated, truncated, info = env.step(env.action_space.sample())
         total_energy += info["uv_slot_energy_kj"].sum()
         core = env.core
-        np.testing.assert_allclose(core.poi_remaining_mbit[0] + core.poi_collected_mbit[0]
-                                   + core.poi_dropped_mbit[0], initial, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(core.poi_remaining_mbit[0] + core.poi_collected_mbit[0], initial,
+                                   rtol=1e-12, atol=1e-9)
+        assert np.all(core.poi_dropped_mbit[0] >= 0)
         assert np.all(core.poi_remaining_mbit[0] >= 0)
         assert reward == pytest.approx(info["reward_efficiency"] - info["reward_penalty"])
         done = terminated or truncated
