@@ -1,0 +1,1 @@
+"""Config files into the typed dataclasses of each component: see :mod:`.loader`."""
