@@ -54,10 +54,12 @@ class ActorService:
         self.worker = RolloutWorker(envs, self.policy, self.algo.unroll_length, seed=train.seed * 1000 + actor_id)
         self.context = zmq.Context.instance()
         self.sub = make_socket(self.context, zmq.SUB, cluster.sockets, connect=cluster.weights)
-        self.push = make_socket(self.context, zmq.PUSH, cluster.sockets, connect=cluster.trajectories)
+        self.push = make_socket(self.context, zmq.PUSH, cluster.sockets, connect=cluster.trajectories,
+                                zmtp_heartbeat=False)  # the replay pushes back by not reading
         self.sender = sender_id(f"actor{actor_id}")
         self.seq = 0
         self.newest_seen = 0
+        self.weights_sender = ""
         self.schema = weights_schema()
         self.rejections = RateLimitedLogger(log, interval_s=10.0)
         self._metrics(metrics)
@@ -76,8 +78,7 @@ class ActorService:
                                    "Newest weight version seen minus the version acting.", ("actor",)).labels(
             actor=label)
         self.m_latency = metrics.create(catalogue.WEIGHT_BROADCAST_LATENCY)
-        self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.",
-                                          ("reason",))
+        self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_blocked = metrics.counter("dvc_actor_send_blocked_total",
                                          "Send attempts that timed out because the replay pushed back.")
         self.m_seconds = metrics.counter("dvc_actor_seconds_total", "Where the actor's time goes.", ("part",))
@@ -90,7 +91,10 @@ class ActorService:
         while frames is not None:
             try:
                 message = decode(frames, self.schema)
-                if message.meta["version"] > max(self.policy.version, newest.meta["version"] if newest else 0):
+                # a restarted learner (new sender id) may count versions from a lower number again
+                if message.sender != self.weights_sender:
+                    newest, self.weights_sender, self.newest_seen = message, message.sender, 0
+                elif message.meta["version"] > max(self.policy.version, newest.meta["version"] if newest else 0):
                     newest = message
                 self.newest_seen = max(self.newest_seen, message.meta["version"])
             except ProtocolError as exc:

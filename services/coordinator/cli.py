@@ -4,7 +4,6 @@ them, serve metrics, show progress, stop at the budget or on Ctrl-C / SIGTERM, a
 from __future__ import annotations
 
 import sys
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +12,8 @@ import click
 from disastervc.common.algos.config import ALGO_NAMES
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.telemetry.logging_setup import setup_logging
-from disastervc.services.coordinator.cluster import ClusterRun, loopback_endpoints
+from disastervc.services.coordinator.chaos import DEFAULT_TARGETS, FaultInjector, chaos_report
+from disastervc.services.coordinator.cluster import ClusterRun, RunResult, loopback_endpoints
 from disastervc.services.runtime import StopSignal, load_settings
 
 
@@ -22,25 +22,32 @@ def main() -> None:
     """Run DisasterVC's distributed actor / replay / learner service."""
 
 
-@main.command()
-@click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
-              help="TOML/JSON/YAML config with [train], [algo], [sim] and [cluster] tables; flags override it.")
-@click.option("--actors", type=click.IntRange(min=1), help="Actor processes (default 2).")
-@click.option("--algo", type=click.Choice(ALGO_NAMES), help="Algorithm (default drl-disastervc).")
-@click.option("--scene", help="Bundled scene name or scene file (default city-earthquake).")
-@click.option("--total-env-steps", type=click.IntRange(min=1), help="Stop after this many env steps.")
-@click.option("--run-dir", help="Run directory (default runs/train).")
-@click.option("--seed", type=click.IntRange(min=0))
-@click.option("--device", help="Learner device: cpu, cuda or cuda:N.")
-@click.option("--eval-episodes", type=click.IntRange(min=0), help="Greedy episodes scored at the end.")
-@click.option("--resume", is_flag=True, default=None, help="The learner continues from its newest checkpoint.")
-@click.option("--metrics-port", type=click.IntRange(min=0, max=65535), default=0,
-              help="The coordinator's own /metrics port (0: any free port).")
-@click.option("--fixed-endpoints", is_flag=True,
-              help="Use the config's endpoints instead of fresh free loopback ports.")
-@click.option("--quiet", is_flag=True, help="No progress bar.")
-def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool, **flags: Any) -> None:
-    """Train on this host with separate replay, learner and actor processes."""
+def cluster_options(command):  # noqa: ANN001, ANN201 - a click decorator
+    options = [
+        click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
+                     help="TOML/JSON/YAML config with [train], [algo], [sim] and [cluster] tables; flags override it."),
+        click.option("--actors", type=click.IntRange(min=1), help="Actor processes (default 2)."),
+        click.option("--algo", type=click.Choice(ALGO_NAMES), help="Algorithm (default drl-disastervc)."),
+        click.option("--scene", help="Bundled scene name or scene file (default city-earthquake)."),
+        click.option("--total-env-steps", type=click.IntRange(min=1), help="Stop after this many env steps."),
+        click.option("--run-dir", help="Run directory (default runs/train)."),
+        click.option("--seed", type=click.IntRange(min=0)),
+        click.option("--device", help="Learner device: cpu, cuda or cuda:N."),
+        click.option("--eval-episodes", type=click.IntRange(min=0), help="Greedy episodes scored at the end."),
+        click.option("--resume", is_flag=True, default=None, help="The learner continues from its newest checkpoint."),
+        click.option("--metrics-port", type=click.IntRange(min=0, max=65535), default=0,
+                     help="The coordinator's own /metrics port (0: any free port)."),
+        click.option("--fixed-endpoints", is_flag=True,
+                     help="Use the config's endpoints instead of fresh free loopback ports."),
+        click.option("--quiet", is_flag=True, help="No progress bar."),
+    ]
+    for option in reversed(options):
+        command = option(command)
+    return command
+
+
+def prepare_run(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool,
+                flags: dict[str, Any]) -> ClusterRun:
     settings = load_settings(config_file, flags, {})
     try:
         load_scene(settings.train.scene)
@@ -48,8 +55,10 @@ def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet
         raise click.ClickException(str(exc)) from None
     setup_logging("coordinator", Path(settings.train.run_dir) / "logs" / "coordinator.log")
     cluster = settings.cluster if fixed_endpoints else loopback_endpoints(settings.cluster)
-    run = ClusterRun(replace(settings.train), cluster, metrics_port=metrics_port, show_progress=not quiet)
-    result = run.run(StopSignal().install())
+    return ClusterRun(settings.train, cluster, metrics_port=metrics_port, show_progress=not quiet)
+
+
+def report_and_exit(result: RunResult) -> None:
     summary = result.summary
     click.echo(f"run directory: {result.run_dir}")
     click.echo(f"env steps {summary['env_steps']}, updates {summary['updates']}, episodes {summary['episodes']}, "
@@ -61,3 +70,32 @@ def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet
         click.echo(f"failed: {', '.join(summary['failed'])} (see {result.run_dir / 'logs'})", err=True)
         sys.exit(1)
     sys.exit(130 if result.interrupted else 0)
+
+
+@main.command()
+@cluster_options
+def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool, **flags: Any) -> None:
+    """Train on this host with separate replay, learner and actor processes."""
+    run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
+    report_and_exit(run.run(StopSignal().install()))
+
+
+@main.command()
+@cluster_options
+@click.option("--kill", "targets", multiple=True, default=DEFAULT_TARGETS, show_default=True,
+              help="Processes to kill -9, in order (repeatable).")
+@click.option("--warmup-s", type=click.FloatRange(min=0), default=20.0, show_default=True)
+@click.option("--interval-s", type=click.FloatRange(min=0), default=20.0, show_default=True)
+def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool, targets: tuple[str, ...],
+          warmup_s: float, interval_s: float, **flags: Any) -> None:
+    """A bounded fault-injection run: train while killing processes; print what was injected, what
+    recovered and what was lost."""
+    run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
+    injector = FaultInjector(run.run_dir, targets=targets, warmup_s=warmup_s, interval_s=interval_s)
+    injector.start()
+    result = run.run(StopSignal().install())
+    injector.stop()
+    report = chaos_report(injector.injections, result.summary)
+    (result.run_dir / "chaos.md").write_text(report + "\n")
+    click.echo(report)
+    report_and_exit(result)

@@ -94,7 +94,7 @@ class ClusterRun:
         learner_extra = ("--synchronous",) if self.synchronous else ()
         specs.append(ProcessSpec("learner", "learner", (*base, "disastervc.services.learner", *common,
                                  *learner_extra, "--metrics-port", str(p), "--log-file", str(logs / "learner.log")),
-                                 logs / "learner.stdout", p, host))
+                                 logs / "learner.stdout", p, host, restart_extra=("--resume",)))
         for index in range(0 if self.synchronous else self.train.actors):
             p = port()
             specs.append(ProcessSpec(f"actor{index}", "actor", (*base, "disastervc.services.actor", *common,
@@ -116,7 +116,8 @@ class ClusterRun:
         coordinator_port = self.metrics.serve(self.metrics_port or 0, host=self.cluster.metrics_host)
         self.write_run_files(specs, coordinator_port)
         supervisor = Supervisor(specs, self.cluster.restart_budget, self.cluster.restart_backoff_s,
-                                on_restart=lambda service: self.m_restarts.labels(service=service).inc())
+                                on_restart=lambda service: self.m_restarts.labels(service=service).inc(),
+                                pid_file=self.run_dir / "processes.json")
         started = time.perf_counter()
         failed: list[str] = []
         supervisor.start_all()

@@ -7,6 +7,7 @@ then stops them in a chosen order (actors, learner, replay): SIGTERM, then SIGKI
 from __future__ import annotations
 
 import contextlib
+import json
 import logging
 import os
 import signal
@@ -28,6 +29,8 @@ class ProcessSpec:
     log_path: Path
     metrics_port: int
     host: str = "127.0.0.1"
+    restart_extra: tuple[str, ...] = ()
+    """Flags added when the process is restarted (the learner resumes from its checkpoint)."""
 
 
 @dataclass
@@ -46,8 +49,9 @@ class Supervisor:
     """Starts the processes of ``specs``; ``poll()`` restarts crashed ones; ``stop()`` ends them all."""
 
     def __init__(self, specs: list[ProcessSpec], restart_budget: int, restart_backoff_s: float,
-                 on_restart=None) -> None:  # noqa: ANN001 - callable(service name)
+                 on_restart=None, pid_file: Path | None = None) -> None:  # noqa: ANN001 - callable(service)
         self.processes = {spec.name: ManagedProcess(spec) for spec in specs}
+        self.pid_file = pid_file
         self.restart_budget = restart_budget
         self.restart_backoff_s = restart_backoff_s
         self.on_restart = on_restart
@@ -60,12 +64,25 @@ class Supervisor:
         spec = managed.spec
         spec.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(spec.log_path, "ab") as log_file:
-            managed.popen = subprocess.Popen(list(spec.argv), stdout=log_file, stderr=subprocess.STDOUT,
+            argv = list(spec.argv) + (list(spec.restart_extra) if managed.restarts else [])
+            managed.popen = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
                                              stdin=subprocess.DEVNULL, start_new_session=True,
                                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
         managed.restart_at = None
         managed.pids.append(managed.popen.pid)
         log.info("started %s (pid %d): log %s", spec.name, managed.popen.pid, spec.log_path)
+        self._write_pids()
+
+    def _write_pids(self) -> None:
+        """RUN_DIR/processes.json: the live pid of every process (for operators and fault injection)."""
+        if self.pid_file is None:
+            return
+        live = {name: {"pid": m.popen.pid if m.popen else None, "service": m.spec.service,
+                       "restarts": m.restarts, "metrics_port": m.spec.metrics_port}
+                for name, m in self.processes.items()}
+        temporary = self.pid_file.with_suffix(".tmp")
+        temporary.write_text(json.dumps(live, indent=1))
+        os.replace(temporary, self.pid_file)
 
     def poll(self) -> list[str]:
         """Restart crashed processes whose backoff has passed; returns names that failed for good."""

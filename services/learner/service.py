@@ -81,8 +81,7 @@ class LearnerService:
         self.m_lag = metrics.create(catalogue.POLICY_LAG)
         self.m_published = metrics.create(catalogue.WEIGHTS_PUBLISHED)
         self.m_version = metrics.gauge("dvc_learner_weight_version", "Newest weight version published.")
-        self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.",
-                                          ("reason",))
+        self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_batches = metrics.counter("dvc_learner_batches_received_total",
                                          "Batches received from the replay, by the actor that made them.", ("actor",))
         self.m_wait = metrics.counter("dvc_learner_wait_seconds_total", "Time spent waiting for batches.")

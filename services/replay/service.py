@@ -48,7 +48,8 @@ class ReplayService:
         self.n_action_components = n_action_components
         self.replay: RepetitiveReplay[StoredBatch] = RepetitiveReplay(capacity, max_uses)
         self.context = zmq.Context.instance()
-        self.pull = make_socket(self.context, zmq.PULL, cluster.sockets, bind=cluster.trajectories)
+        self.pull = make_socket(self.context, zmq.PULL, cluster.sockets, bind=cluster.trajectories,
+                                zmtp_heartbeat=False)  # it stops reading on purpose when full
         self.router = make_socket(self.context, zmq.ROUTER, cluster.sockets, bind=cluster.batches)
         self.waiting: deque[bytes] = deque()
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components)
@@ -60,7 +61,7 @@ class ReplayService:
 
     def _metrics(self, metrics: MetricsRegistry) -> None:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
-        self.m_rejected = metrics.counter("dvc_messages_rejected_total", "Messages rejected, by reason.", ("reason",))
+        self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
         self.m_dropped_batches = metrics.counter(
             "dvc_replay_batches_dropped_total", "Batches evicted before their b_K uses (learner too slow).")
@@ -74,14 +75,17 @@ class ReplayService:
         self.m_waiting = metrics.gauge("dvc_replay_learner_requests_waiting", "Learner requests not yet answered.")
 
     def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
-        poller = zmq.Poller()
-        poller.register(self.pull, zmq.POLLIN)
-        poller.register(self.router, zmq.POLLIN)
+        with_trajectories, requests_only = zmq.Poller(), zmq.Poller()
+        with_trajectories.register(self.pull, zmq.POLLIN)
+        for poller in (with_trajectories, requests_only):
+            poller.register(self.router, zmq.POLLIN)
         log.info("replay: trajectories on %s, batches on %s, b_M=%d b_K=%d", self.cluster.trajectories,
                  self.cluster.batches, self.replay.capacity, self.replay.max_uses)
         while not stop.is_set():
+            # while full, do not even poll the trajectories: they wait in the socket (back-pressure)
+            poller = with_trajectories if self._has_room() else requests_only
             ready = dict(poller.poll(timeout=100))
-            if self.pull in ready and self._has_room():
+            if self.pull in ready:
                 self._drain_trajectories()
             if self.router in ready:
                 self._drain_requests()

@@ -1,0 +1,100 @@
+"""Bounded fault injection for ``dvc-cluster chaos``: while a run trains, kill -9 an actor, the learner
+and the replay in turn, then report what was injected, what recovered and what was lost."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
+
+DEFAULT_TARGETS = ("actor0", "learner", "replay")
+
+
+@dataclass
+class Injection:
+    at_s: float
+    process: str
+    pid: int
+    updates_before: float
+    recovered_after_s: float | None = None
+
+
+@dataclass
+class FaultInjector:
+    """Kills each of ``targets`` with SIGKILL, ``interval_s`` apart, after ``warmup_s``; then waits for
+    the learner's update count to grow again (recovery)."""
+
+    run_dir: Path
+    targets: tuple[str, ...] = DEFAULT_TARGETS
+    warmup_s: float = 20.0
+    interval_s: float = 20.0
+    injections: list[Injection] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+
+    def start(self) -> threading.Thread:
+        thread = threading.Thread(target=self._run, name="fault-injector", daemon=True)
+        thread.start()
+        return thread
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def _processes(self) -> dict[str, Any]:
+        path = self.run_dir / "processes.json"
+        return json.loads(path.read_text()) if path.is_file() else {}
+
+    def _learner_updates(self) -> float:
+        learner = self._processes().get("learner")
+        text = scrape_text("127.0.0.1", learner["metrics_port"]) if learner else None
+        return total(parse_samples(text), "dvc_learner_updates_total") if text else -1.0
+
+    def _run(self) -> None:
+        started = time.monotonic()
+        if self._stop.wait(self.warmup_s):
+            return
+        for target in self.targets:
+            process = self._processes().get(target)
+            if process is None or process["pid"] is None:
+                continue
+            injection = Injection(at_s=time.monotonic() - started, process=target, pid=process["pid"],
+                                  updates_before=self._learner_updates())
+            try:
+                os.kill(process["pid"], signal.SIGKILL)
+            except ProcessLookupError:
+                continue
+            self.injections.append(injection)
+            self._await_recovery(injection, started)
+            if self._stop.wait(self.interval_s):
+                return
+
+    def _await_recovery(self, injection: Injection, started: float) -> None:
+        """Recovered once the learner (restarted, resumed) makes updates beyond those before the fault."""
+        while not self._stop.wait(1.0):
+            updates = self._learner_updates()
+            if updates > injection.updates_before >= 0 or (injection.process == "learner" and updates > 0
+                                                          and injection.updates_before < 0):
+                injection.recovered_after_s = time.monotonic() - started - injection.at_s
+                return
+
+
+def chaos_report(injections: list[Injection], summary: dict[str, Any]) -> str:
+    """What was injected, what recovered and what was lost, as a Markdown table and lines."""
+    lines = ["| t (s) | killed | pid | recovered after (s) |", "|---:|---|---:|---:|"]
+    for item in injections:
+        recovered = f"{item.recovered_after_s:.1f}" if item.recovered_after_s is not None else "NOT RECOVERED"
+        lines.append(f"| {item.at_s:.1f} | {item.process} | {item.pid} | {recovered} |")
+    lines += [
+        "",
+        f"restarts: {summary.get('restarts', {})}",
+        f"trajectory batches sent {summary.get('trajectory_batches_sent', 0)}, received "
+        f"{summary.get('trajectory_batches_received', 0)}, lost in flight {summary.get('batches_lost_in_flight', 0)}",
+        f"learner updates at the end: {summary.get('updates', 0)}, weight version {summary.get('weight_version', 0)}",
+    ]
+    return "\n".join(lines)
