@@ -1,0 +1,75 @@
+"""The factorised multi-agent policy of section 4.1.1: one categorical per UV per action component.
+
+Logits have shape (N, U, sum(action_dims)): for each UV the polar, azimuth and distance logits
+side by side. Actions are (N, U * 3) UV-major index triples, the env's layout. The joint
+probability is the product over UVs and components, so the joint log-probability and the joint
+entropy (eq 14) are sums.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch.nn import functional as F  # noqa: N812 (the torch convention)
+
+
+def component_log_probs(logits: torch.Tensor, action_dims: Sequence[int]) -> list[torch.Tensor]:
+    """Per component c a (N, U, action_dims[c]) log-softmax."""
+    if logits.shape[-1] != sum(action_dims):
+        raise ValueError(f"logits end with {logits.shape[-1]} entries, expected sum{tuple(action_dims)}")
+    return [F.log_softmax(part, dim=-1) for part in torch.split(logits, list(action_dims), dim=-1)]
+
+
+def joint_log_prob(logits: torch.Tensor, actions: torch.Tensor, action_dims: Sequence[int]) -> torch.Tensor:
+    """log pi(a | s) summed over UVs and components: logits (N, U, sum dims), actions (N, U * 3) -> (N,)."""
+    n_uvs = logits.shape[-2]
+    triples = actions.reshape(*actions.shape[:-1], n_uvs, len(action_dims))
+    total = torch.zeros(logits.shape[:-2], dtype=logits.dtype, device=logits.device)
+    for c, log_probs in enumerate(component_log_probs(logits, action_dims)):
+        total = total + log_probs.gather(-1, triples[..., c:c + 1]).squeeze(-1).sum(-1)
+    return total
+
+
+def joint_entropy(logits: torch.Tensor, action_dims: Sequence[int]) -> torch.Tensor:
+    """Entropy of the joint policy, eq 14, summed over UVs and components: (N, U, sum dims) -> (N,)."""
+    total = torch.zeros(logits.shape[:-2], dtype=logits.dtype, device=logits.device)
+    for log_probs in component_log_probs(logits, action_dims):
+        total = total - (log_probs.exp() * log_probs).sum(-1).sum(-1)
+    return total
+
+
+def sample_actions(logits: torch.Tensor, action_dims: Sequence[int],
+                   rng: np.random.Generator | torch.Generator | None, greedy: bool = False
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Draw one action per row: (N, U * 3) int64 indices and their joint log-prob (N,).
+
+    Inverse-CDF sampling from uniforms drawn by ``rng`` (a numpy Generator or a torch Generator on
+    the logits' device), so a seeded actor is reproducible. ``greedy`` takes each component's mode.
+    """
+    n_rows, n_uvs = logits.shape[0], logits.shape[1]
+    picks = []
+    for log_probs in component_log_probs(logits, action_dims):
+        if greedy:
+            picks.append(log_probs.argmax(-1))
+            continue
+        if isinstance(rng, np.random.Generator):
+            uniform = torch.from_numpy(rng.random((n_rows, n_uvs, 1))).to(logits.device, logits.dtype)
+        else:
+            uniform = torch.rand((n_rows, n_uvs, 1), generator=rng, device=logits.device, dtype=logits.dtype)
+        cdf = log_probs.exp().cumsum(-1)
+        index = (cdf < uniform).sum(-1)
+        picks.append(index.clamp(max=log_probs.shape[-1] - 1))  # rounding can leave cdf[-1] < uniform
+    actions = torch.stack(picks, dim=-1).reshape(n_rows, n_uvs * len(action_dims)).to(torch.int64)
+    return actions, joint_log_prob(logits, actions, action_dims)
+
+
+def flat_move_index(actions: torch.Tensor, n_uvs: int, action_dims: Sequence[int]) -> torch.Tensor:
+    """Per-UV flattened move index (polar * n_azimuth + azimuth) * n_distance + distance, the env's
+    move-table row: (..., U * 3) -> (..., U). Indexes the pixel-control head's actions."""
+    triples = actions.reshape(*actions.shape[:-1], n_uvs, len(action_dims))
+    index = torch.zeros(triples.shape[:-1], dtype=torch.int64, device=actions.device)
+    for c, size in enumerate(action_dims):
+        index = index * size + triples[..., c]
+    return index

@@ -1,0 +1,208 @@
+"""The central learner of Algorithm 2 as a pure object: ``update(batch) -> stats``.
+
+No sockets, files or threads: a single-process trainer and the distributed learner service both
+feed it :class:`TrajectoryBatch` es (from an RER or fresh) and publish what it returns.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from disastervc.common.algos import losses
+from disastervc.common.algos.batch import TrajectoryBatch
+from disastervc.common.algos.config import AlgoConfig
+from disastervc.common.algos.distributions import flat_move_index, joint_log_prob
+from disastervc.common.algos.objectives import PolicyTerms, pixel_control_term, policy_terms
+from disastervc.common.models.network import DisasterVCNet, build_model
+
+CHECKPOINT_FORMAT = 1
+
+
+@dataclass(frozen=True)
+class LearnerStats:
+    """What one update did; all plain floats so that any logger or the wire can carry them."""
+
+    total_loss: float
+    policy_loss: float
+    value_loss: float
+    entropy: float
+    """Mean joint entropy of eq 14 (the bonus, before its weight)."""
+    pc_loss: float
+    """Eq 16 (0 without pixel control)."""
+    grad_norm: float
+    """Global gradient norm before clipping."""
+    mean_ratio: float
+    clip_fraction: float
+    transitions: float
+    mean_reward: float
+    """Mean raw env reward of the batch."""
+    policy_lag: float
+    """Mean of (current weight version - the version that acted)."""
+
+    def as_dict(self) -> dict[str, float]:
+        return dataclasses.asdict(self)
+
+
+def make_optimizer(config: AlgoConfig, parameters: Sequence[nn.Parameter]) -> torch.optim.Optimizer:
+    if config.optimizer == "rmsprop":  # IMPALA's settings
+        return torch.optim.RMSprop(parameters, lr=config.lr, alpha=0.99, eps=0.01)
+    return torch.optim.Adam(parameters, lr=config.lr)
+
+
+class Learner:
+    """Online model, optional target copy (policy, value and PC together) and optimizer."""
+
+    def __init__(self, config: AlgoConfig, obs_shape: Sequence[int], n_uvs: int, action_dims: Sequence[int],
+                 device: str | torch.device = "cpu") -> None:
+        self.config = config
+        self.obs_shape = tuple(int(v) for v in obs_shape)
+        self.n_uvs = int(n_uvs)
+        self.action_dims = tuple(int(v) for v in action_dims)
+        self.device = torch.device(device)
+        self.model: DisasterVCNet = build_model(self.obs_shape, self.n_uvs, self.action_dims, config)
+        self.model.to(self.device)
+        self.target_model: DisasterVCNet | None = None
+        if config.needs_target_network:
+            self.target_model = copy.deepcopy(self.model).requires_grad_(False).eval()
+        self.optimizer = make_optimizer(config, list(self.model.parameters()))
+        self.updates = 0
+        self.weight_version = 0
+        self.target_synced_at = 0
+        self.published_at = 0
+
+    # -- Algorithm 2, lines 6-15 -------------------------------------------------------------------------
+    def update(self, batch: TrajectoryBatch) -> LearnerStats:
+        """One gradient step on ``batch`` (Algorithm 2, lines 6-9), then the target sync every t_tar."""
+        batch.validate(self.obs_shape, self.n_uvs * len(self.action_dims))
+        data = {name: torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
+                for name, array in batch.arrays().items()}
+        T, B = batch.unroll_length, batch.n_sequences
+        loss_terms, terms = self._losses(data, T, B)
+        total = losses.total_loss(loss_terms, self.config)
+        grad_norm = self._step(total)
+        self.updates += 1
+        if self.target_model is not None and self.updates % self.config.t_tar == 0:
+            self.sync_target()
+        return LearnerStats(
+            total_loss=total.item(), policy_loss=loss_terms.policy.item(), value_loss=loss_terms.value.item(),
+            entropy=loss_terms.entropy.item(), pc_loss=loss_terms.pixel_control.item(), grad_norm=grad_norm,
+            mean_ratio=terms.mean_ratio, clip_fraction=terms.clip_fraction, transitions=float(T * B),
+            mean_reward=float(batch.rewards.mean()),
+            policy_lag=float(np.mean(self.weight_version - batch.weight_version)))
+
+    def _losses(self, data: dict[str, torch.Tensor], T: int, B: int) -> tuple[losses.LossTerms, PolicyTerms]:
+        obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
+        self.model.train()
+        online = self.model(obs_flat, compute_pc=False)
+        target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online.hidden)
+        logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
+        values = online.value.reshape(T + 1, B)
+        learner_logp = joint_log_prob(logits, data["actions"], self.action_dims)
+        target_logp = joint_log_prob(target_logits.reshape(T + 1, B, *logits.shape[2:])[:T], data["actions"],
+                                     self.action_dims)
+        rewards = data["rewards"] * self.config.reward_scale
+        discounts = self.config.gamma * (~data["dones"]).to(rewards.dtype)
+        terms = policy_terms(self.config, learner_logp, data["behaviour_logp"], target_logp, rewards,
+                             discounts, values)
+        pc_loss = torch.zeros((), device=self.device)
+        if self.model.pixel_control is not None and bootstrap_max_q is not None:
+            moves = flat_move_index(data["actions"], self.n_uvs, self.action_dims).reshape(T * B, self.n_uvs)
+            q_taken = self.model.pixel_control.q_for_moves(online.hidden[:T * B], moves)
+            pc_loss = pixel_control_term(self.config, data["obs"], data["dones"],
+                                         q_taken.reshape(T, B, *q_taken.shape[1:]),
+                                         bootstrap_max_q.reshape(T + 1, B, *bootstrap_max_q.shape[1:]),
+                                         self.model.pc_cell_shape)
+        return losses.LossTerms(policy=terms.policy_loss, value=losses.value_loss(values[:T], terms.value_targets),
+                                entropy=losses.entropy_bonus(logits, self.action_dims), pixel_control=pc_loss), terms
+
+    @torch.no_grad()
+    def _target_outputs(self, obs_flat: torch.Tensor, online_hidden: torch.Tensor
+                        ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """pi_tar's logits (N, U, sum dims) and the PC bootstrap max_a Q (N, U, z, x, y) of every
+        observation: the target network's, or without one the online network's, detached."""
+        model, hidden = self.model, online_hidden
+        if self.target_model is not None:
+            model = self.target_model
+            hidden = model(obs_flat, compute_pc=False).hidden
+        head = model.pixel_control
+        return model.policy(hidden), None if head is None else head.max_q(hidden)
+
+    def _step(self, total: torch.Tensor) -> float:
+        self.optimizer.zero_grad(set_to_none=True)
+        total.backward()
+        grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), self.config.max_grad_norm)
+        self.optimizer.step()
+        return float(grad_norm)
+
+    def sync_target(self) -> None:
+        """Target network <- online network (Algorithm 2, line 13)."""
+        if self.target_model is None:
+            raise RuntimeError(f"config {self.config.name!r} has use_target=False: no target network to sync")
+        self.target_model.load_state_dict(self.model.state_dict())
+        self.target_synced_at = self.updates
+
+    # -- publishing weights to actors (Algorithm 2, lines 14-15) ------------------------------------------
+    def should_publish(self) -> bool:
+        """True once every t_sync updates, until :meth:`publish_weights` is called."""
+        return self.updates > self.published_at and self.updates % self.config.t_sync == 0
+
+    def publish_weights(self) -> tuple[int, dict[str, np.ndarray]]:
+        """Increment the weight version; return it with a CPU numpy copy of the acting model's state."""
+        self.weight_version += 1
+        self.published_at = self.updates
+        return self.weight_version, self.weights()
+
+    def weights(self) -> dict[str, np.ndarray]:
+        """CPU numpy copy of the online model's state (what :class:`ActorPolicy` loads)."""
+        return {name: t.detach().cpu().numpy().copy() for name, t in self.model.state_dict().items()}
+
+    # -- checkpoints ----------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything to resume: tensors, numbers, strings, lists and dicts only, so that
+        ``torch.load(path, weights_only=True)`` reads it back."""
+        return {
+            "format": CHECKPOINT_FORMAT, "config_name": self.config.name, "config": self.config.to_dict(),
+            "obs_shape": list(self.obs_shape), "n_uvs": self.n_uvs, "action_dims": list(self.action_dims),
+            "model": self.model.state_dict(),
+            "target": None if self.target_model is None else self.target_model.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "counters": {"updates": self.updates, "weight_version": self.weight_version,
+                         "target_synced_at": self.target_synced_at, "published_at": self.published_at},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict` output; a checkpoint of another algorithm or shape raises ValueError."""
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"checkpoint format {state.get('format')!r} is not {CHECKPOINT_FORMAT}")
+        mine = {"config_name": self.config.name, "obs_shape": list(self.obs_shape), "n_uvs": self.n_uvs,
+                "action_dims": list(self.action_dims)}
+        for key, value in mine.items():
+            if state.get(key) != value:
+                raise ValueError(f"checkpoint {key} is {state.get(key)!r}, this learner has {value!r}")
+        self.model.load_state_dict(state["model"])
+        if (state["target"] is None) != (self.target_model is None):
+            raise ValueError("checkpoint and learner disagree on having a target network (use_target)")
+        if self.target_model is not None:
+            self.target_model.load_state_dict(state["target"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        counters = state["counters"]
+        self.updates = int(counters["updates"])
+        self.weight_version = int(counters["weight_version"])
+        self.target_synced_at = int(counters["target_synced_at"])
+        self.published_at = int(counters["published_at"])
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, Any], device: str | torch.device = "cpu") -> Learner:
+        """A learner rebuilt from a checkpoint alone (its config, shapes and weights)."""
+        learner = cls(AlgoConfig.from_dict(state["config"]), state["obs_shape"], state["n_uvs"],
+                      state["action_dims"], device=device)
+        learner.load_state_dict(state)
+        return learner
