@@ -1,0 +1,225 @@
+"""dvc-experiment: presets, plans, the paper's numbers, reports and plots, and every experiment's smoke
+preset end to end through the CLI (the slow part: about half a minute each on two cores)."""
+
+from __future__ import annotations
+
+import json
+import re
+import struct
+from pathlib import Path
+
+import pytest
+import torch
+from click.testing import CliRunner
+
+from disastervc.common.experiments.plans import ABLATION_VARIANTS, PLANS, RunSpec, plan_heads_bk, plan_pois
+from disastervc.common.experiments.presets import (
+    ALL_ALGORITHMS,
+    EXPERIMENTS,
+    PAPER,
+    PRESETS,
+    SMOKE,
+    CityShape,
+    Preset,
+    get_preset,
+)
+from disastervc.common.experiments.reference import load_reference, parse_text_figure, table2_cell, text_figures
+from disastervc.common.experiments.report import NOT_RUN, format_mean_std, render_report
+from disastervc.common.experiments.runner import ExperimentResult, RunResult, execute_plan, load_results, machine_info
+from disastervc.services.experiment.cli import main
+
+METRICS = ("zeta", "sigma", "kappa", "xi", "energy_kj")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
+# ---------------------------------------------------------------- presets and plans
+
+
+def _preset(**changes) -> Preset:
+    return SMOKE.replace(**changes)
+
+
+@pytest.mark.parametrize("changes, message", [
+    ({"env_steps": 0}, "env_steps"),
+    ({"eval_episodes": 0}, "eval_episodes"),
+    ({"poi_grid": ()}, "poi_grid must not be empty"),
+    ({"heads_grid": (1, 1)}, "repeated"),
+    ({"bk_grid": (0,)}, "bk_grid"),
+    ({"T": 0}, "T must be"),
+    ({"snr_grid_db": (float("nan"),)}, "snr_grid_db"),
+    ({"actors": True}, "actors"),
+])
+def test_preset_validation_names_the_field(changes, message):
+    with pytest.raises(ValueError, match=message):
+        _preset(**changes)
+
+
+def test_city_shape_and_unknown_preset_are_rejected():
+    with pytest.raises(ValueError, match="workzone_m"):
+        CityShape(workzone_m=(100.0, 0.0, 50.0))
+    with pytest.raises(ValueError, match="unknown preset 'huge'; known: smoke, cpu, paper"):
+        get_preset("huge")
+    assert set(PRESETS) == {"smoke", "cpu", "paper"}
+
+
+def test_paper_preset_has_the_papers_grids(tmp_path):
+    assert PAPER.eval_episodes == 50 and PAPER.T is None and PAPER.scene == "city-earthquake"
+    specs = plan_heads_bk(PAPER, tmp_path)
+    assert {(s.algo_overrides["heads"], s.algo_overrides["b_K"]) for s in specs} == {
+        (h, k) for h in (1, 2, 4, 8, 16) for k in (1, 2, 3, 4)}
+    pois = plan_pois(PAPER, tmp_path)
+    assert sorted({s.setting["P"] for s in pois}) == [175, 250, 325, 400, 475]
+    assert {s.setting["U"] for s in pois} == {2} and {s.algo for s in pois} == set(ALL_ALGORITHMS)
+    assert all(Path(s.scene).is_file() for s in pois)
+    learned_dirs = [s.run_dir for s in pois if s.learned]
+    assert len(set(learned_dirs)) == len(learned_dirs) == 20  # no two runs share a folder
+
+
+def test_smoke_plans_are_small_and_ablation_removes_parts(tmp_path):
+    sizes = {name: len(PLANS[name](SMOKE, tmp_path / name)) for name in EXPERIMENTS}
+    assert sizes == {"main": 6, "ablation": 4, "heads-bk": 4, "pois": 12, "uvs": 12, "snr": 12}
+    ablation = PLANS["ablation"](SMOKE, tmp_path / "a")
+    assert [s.label for s in ablation] == [label for label, _ in ABLATION_VARIANTS]
+    assert ablation[3].algo_overrides["use_pc"] is False and ablation[3].algo_overrides["use_mhra"] is False
+    assert ablation[0].algo_overrides["batch_size"] == 30  # the preset's overrides reach every learned run
+    assert all(s.sim_params == {"T": 20} for s in ablation)
+
+
+# ---------------------------------------------------------------- the paper's numbers
+
+
+def test_reference_data_holds_the_papers_tables():
+    reference = load_reference()
+    assert reference["table1_ablation"]["DRL-DisasterVC(3D)"] == [0.921, 0.108, 0.945, 1.440]
+    assert table2_cell(4, 3) == {"zeta": 0.920, "sigma": 0.109, "kappa": 0.943, "xi": 1.437}
+    assert table2_cell(3, 3) is None and table2_cell(4, 5) is None
+    assert len(reference["text_figures"]) == 9
+
+
+def test_text_figures_are_parsed_and_matched():
+    point = parse_text_figure({"setting": "P=475, U=2, snr0=15", "metric": "xi", "DRL-DisasterVC(3D)": 2.07})
+    assert point.fixed == {"P": 475.0, "U": 2.0, "snr0": 15.0} and point.is_point
+    assert point.concerns("P") and not point.concerns("U") and not point.concerns("snr0")
+    assert point.matches({"P": 475, "U": 2, "snr0": 15.0})
+    assert not point.matches({"P": 475, "U": 4, "snr0": 15.0})
+    claim = parse_text_figure({"setting": "U in [2,25], P=250", "metric": "xi", "SP_max": 0.7})
+    assert claim.ranges == {"U": (2.0, 25.0)} and not claim.is_point and claim.concerns("U")
+    assert not claim.matches({"P": 250, "U": 2, "snr0": 15.0})
+    assert {f.setting_text for f in text_figures("snr0")} == {"snr0=17, U=2, P=250", "all snr0 in [13,17]"}
+    assert len(text_figures("U")) == 5 and len(text_figures("P")) == 2
+
+
+def _fake_run(label: str, algo: str, setting: dict, xi: float) -> RunResult:
+    metrics = {name: {"mean": xi if name == "xi" else 0.5, "std": 0.01} for name in METRICS}
+    spec = RunSpec(experiment="pois", label=label, algo=algo, scene="x", setting=setting)
+    return RunResult(spec=spec, metrics=metrics, episodes=3, train=None, curves={}, eval_wall_s=0.0)
+
+
+def test_sweep_report_fills_in_the_paper_where_the_setting_matches(tmp_path):
+    runs = [_fake_run(label, algo, {"P": p, "U": 2, "snr0": 15.0}, xi)
+            for p in (175, 475) for label, algo, xi in (("DRL-DisasterVC(3D)", "drl-disastervc", 2.0 + p / 1000),
+                                                        ("IMPACT", "impact", 1.0))]
+    result = ExperimentResult(experiment="pois", preset=PAPER, command="dvc-experiment pois", started_utc="now",
+                              machine=machine_info("cpu"), wall_s=1.0, runs=runs)
+    report = render_report(result, [], tmp_path)
+    line = next(row for row in report.splitlines() if row.startswith("| P=475, U=2, snr0=15 | xi"))
+    assert "2.070" in line and format_mean_std(runs[2].metrics["xi"], "xi") in line  # paper 2.07, ours 2.475
+    kappa = next(row for row in report.splitlines() if row.startswith("| P=475, U=2, snr0=15 | kappa"))
+    assert "0.840" in kappa and "0.500 ± 0.010" in kappa
+    assert NOT_RUN not in report  # every quoted point is at a setting we ran
+
+
+# ---------------------------------------------------------------- the CLI's errors
+
+
+@pytest.mark.parametrize("args, message", [
+    (["bogus"], "Invalid value for '{main|ablation|heads-bk|pois|uvs|snr}'"),
+    (["main", "--preset", "huge"], "Invalid value for '--preset'"),
+    (["main", "--device", "gpu"], "expected cpu, cuda or cuda:N"),
+    (["main", "--env-steps", "0"], "Invalid value for '--env-steps'"),
+    (["main", "--jobs", "0"], "Invalid value for '--jobs'"),
+])
+def test_cli_usage_errors_are_clean(args, message, tmp_path):
+    result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "out")])
+    assert result.exit_code == 2, result.output
+    assert message in result.output and "Traceback" not in result.output
+    assert not (tmp_path / "out" / "report.md").exists()
+
+
+def test_cli_unwritable_out_is_a_clean_error(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("not a folder")
+    result = CliRunner().invoke(main, ["main", "--out", str(blocker / "out")])
+    assert result.exit_code == 2 and "cannot write to" in result.output and "Traceback" not in result.output
+
+
+# ---------------------------------------------------------------- end to end
+
+
+@pytest.mark.slow
+def test_parallel_jobs_give_the_same_numbers_as_serial(tmp_path):
+    specs = [s for s in PLANS["main"](SMOKE, tmp_path) if s.algo in ("impala", "sp-ga", "random")]
+    lines: list[str] = []
+    serial = execute_plan(specs, SMOKE, jobs=1, log=lines.append)
+    parallel = execute_plan(specs, SMOKE, jobs=2, log=lines.append)
+    assert [r.metrics for r in serial] == [r.metrics for r in parallel]
+    assert [r.curves for r in serial] == [r.curves for r in parallel] and serial[0].curves["xi"]
+    assert [r.spec.label for r in parallel] == ["IMPALA", "SP", "Random"]
+    assert any(line.startswith("[3/3] done") and "ETA" in line for line in lines)
+
+
+def _png_size(path: Path) -> tuple[int, int]:
+    header = path.read_bytes()[:24]
+    assert header[:8] == PNG_MAGIC, f"{path} is not a PNG"
+    return struct.unpack(">II", header[16:24])
+
+
+PAPER_NUMBER_IN_REPORT = {"main": "1.440", "ablation": "1.355", "heads-bk": "1.437", "pois": "2.070",
+                          "uvs": "0.540", "snr": "0.830"}
+"""One of the paper's numbers each smoke report must show (Table 1, Table 2, the text of 6.3)."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_smoke_preset_end_to_end(experiment, tmp_path):
+    out = tmp_path / experiment
+    result = CliRunner().invoke(main, [experiment, "--preset", "smoke", "--out", str(out)])
+    assert result.exit_code == 0, result.output
+    report = (out / "report.md").read_text()
+    data = json.loads((out / "results.json").read_text())
+    assert f"`dvc-experiment {experiment} --preset smoke --out {out} --device cpu --seed 0 --jobs 1`" in report
+    assert PAPER_NUMBER_IN_REPORT[experiment] in report and "far from converged" in report
+    runs = data["runs"]
+    assert len(runs) == len(PLANS[experiment](SMOKE, tmp_path / "plan"))
+    for run in runs:
+        label = run["spec"]["label"]
+        for metric in METRICS:
+            assert format_mean_std(run["metrics"][metric], metric) in report, (label, metric)
+        if run["spec"]["algo"] in ("sp-ga", "random"):
+            assert run["train"] is None and run["curves"] == {}
+            continue
+        assert run["train"]["env_steps"] >= SMOKE.env_steps and run["train"]["updates"] > 0
+        assert (Path(run["spec"]["run_dir"]) / "checkpoints" / "latest.pth").is_file()
+        steps = [step for step, _ in run["curves"]["xi"]]
+        assert len(steps) >= 3 and steps == sorted(steps) and steps[-1] <= run["train"]["env_steps"]
+    if experiment in ("main", "ablation"):  # each table row holds that run's own numbers, in column order
+        for run in runs:
+            row = next(line for line in report.splitlines() if line.startswith(f"| {run['spec']['label']} "))
+            cells = [format_mean_std(run["metrics"][m], m) for m in METRICS]
+            assert re.search(".*".join(re.escape(c) for c in cells), row), row
+    plots = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", report)
+    # the whole report is a function of results.json: nothing in it comes from elsewhere
+    assert render_report(load_results(out / "results.json"), [out / p for p in plots], out) == report
+    assert "metrics.png" in plots and any(p.startswith("curves") for p in plots)
+    for plot in plots:
+        path = out / plot
+        width, height = _png_size(path)
+        assert width >= 800 and height >= 400 and path.stat().st_size > 20_000, plot
