@@ -161,3 +161,19 @@ def test_services_by_hand_late_actor_and_learner_resume(tmp_path):
     finally:
         cluster.stop_all()
     assert torch.load(latest_checkpoint(cluster.run_dir / "checkpoints"), weights_only=True)["format"]
+
+
+@pytest.mark.parametrize("algo", ["impala", "impact", "ca2c"])
+def test_every_algorithm_runs_through_the_cluster(tmp_path, algo):
+    run_dir = tmp_path / algo
+    result = subprocess.run(
+        [PYTHON, "-m", "disastervc.services.coordinator", "up", "--algo", algo, "--scene", "tiny",
+         "--total-env-steps", "1200", "--run-dir", str(run_dir), "--eval-episodes", "1", "--quiet"],
+        capture_output=True, text=True, timeout=180)
+    assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["updates"] > 0 and summary["env_steps"] >= 1200
+    checkpoint = load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))
+    assert checkpoint["learner"]["config_name"] == algo
+    # ca2c is synchronous: the learner steps its own envs, with no actors and no replay
+    assert (set(summary["processes"]) == {"learner"}) == (algo == "ca2c")
