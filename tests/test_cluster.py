@@ -113,6 +113,17 @@ class HandStarted:
             '[cluster]\nrepublish_interval_s = 0.5\nweights_wait_s = 60.0\n')
         self.processes: dict[str, subprocess.Popen] = {}
         self.ports: dict[str, int] = {}
+        self.stderr_files: list = []
+
+    def _stderr(self, name: str):  # noqa: ANN202 - a file object
+        """Where a process's stderr goes (crashes of native code show only there)."""
+        handle = open(self.run_dir.parent / f"{name}.stderr", "ab")  # noqa: SIM115 - closed in close_files
+        self.stderr_files.append(handle)
+        return handle
+
+    def close_files(self) -> None:
+        for handle in self.stderr_files:
+            handle.close()
 
     def start(self, name: str, module: str, *extra: str) -> None:
         self.ports[name] = free_port()
@@ -120,7 +131,7 @@ class HandStarted:
         self.processes[name] = subprocess.Popen(
             [PYTHON, "-m", f"disastervc.services.{module}", "--config", str(self.config), *flags,
              "--metrics-port", str(self.ports[name]), "--log-file", str(self.run_dir.parent / f"{name}.log"), *extra],
-            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+            stdout=subprocess.DEVNULL, stderr=self._stderr(name))
 
     def stop(self, name: str) -> int:
         process = self.processes.pop(name)
@@ -160,6 +171,7 @@ def test_services_by_hand_late_actor_and_learner_resume(tmp_path):
             assert cluster.stop(name) == 0, name
     finally:
         cluster.stop_all()
+        cluster.close_files()
     assert torch.load(latest_checkpoint(cluster.run_dir / "checkpoints"), weights_only=True)["format"]
 
 

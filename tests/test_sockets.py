@@ -91,12 +91,16 @@ def test_socket_config_rejects_bad_values(changes: dict[str, Any]) -> None:
 def test_make_socket_applies_every_option(sockets: Sockets) -> None:
     config = SocketConfig(send_hwm=7, recv_hwm=9, linger_ms=0, max_message_bytes=12345, recv_timeout_ms=321,
                           send_timeout_ms=654, reconnect_ivl_ms=50, reconnect_ivl_max_ms=800,
-                          heartbeat_interval_s=0.5, heartbeat_liveness=4)
+                          heartbeat_interval_s=0.5, heartbeat_liveness=4, zmtp_heartbeats=True)
     sock = sockets(zmq.SUB, config, connect="tcp://127.0.0.1:1")
     expected = {zmq.SNDHWM: 7, zmq.RCVHWM: 9, zmq.LINGER: 0, zmq.MAXMSGSIZE: 12345, zmq.RCVTIMEO: 321,
                 zmq.SNDTIMEO: 654, zmq.RECONNECT_IVL: 50, zmq.RECONNECT_IVL_MAX: 800,
                 zmq.HEARTBEAT_IVL: 500, zmq.HEARTBEAT_TIMEOUT: 2000}
     assert {option: sock.getsockopt(option) for option in expected} == expected
+    # off by default (a libzmq 4.3.5 abort, see SocketConfig.zmtp_heartbeats), and off on request
+    plain = sockets(zmq.SUB, SocketConfig(), connect="tcp://127.0.0.1:1")
+    quiet = sockets(zmq.PULL, config, bind="tcp://127.0.0.1:*", zmtp_heartbeat=False)
+    assert plain.getsockopt(zmq.HEARTBEAT_IVL) == 0 and quiet.getsockopt(zmq.HEARTBEAT_IVL) == 0
 
 
 def test_make_socket_needs_an_endpoint_and_closes_the_socket_when_bind_fails(sockets: Sockets) -> None:

@@ -50,9 +50,11 @@ class TrajectoryBatch:
         """T * B."""
         return self.unroll_length * self.n_sequences
 
-    def validate(self, obs_shape: Sequence[int], n_action_components: int) -> None:
+    def validate(self, obs_shape: Sequence[int], n_action_components: int,
+                 action_dims: Sequence[int] | None = None) -> None:
         """Raise ValueError naming the first field whose dtype or shape is wrong or whose values are
-        not finite. ``obs_shape`` is (2, Z, X, Y); ``n_action_components`` is U * 3."""
+        not finite. ``obs_shape`` is (2, Z, X, Y); ``n_action_components`` is U * 3; with
+        ``action_dims`` (n_polar, n_azimuth, n_distance) every action index must be below its dim."""
         for name, dtype in _DTYPES.items():
             value = getattr(self, name)
             if not isinstance(value, np.ndarray):
@@ -73,6 +75,10 @@ class TrajectoryBatch:
                 raise ValueError(f"TrajectoryBatch.{name} holds non-finite values")
         if (self.actions < 0).any():
             raise ValueError("TrajectoryBatch.actions holds negative indices")
+        if action_dims is not None:
+            limits = np.tile(np.asarray(action_dims, dtype=np.int64), n_action_components // len(action_dims))
+            if (self.actions >= limits).any():
+                raise ValueError(f"TrajectoryBatch.actions holds indices beyond the action dims {tuple(action_dims)}")
         if (self.behaviour_logp > 1e-4).any():
             raise ValueError("TrajectoryBatch.behaviour_logp holds log-probabilities > 0")
 

@@ -5,15 +5,20 @@ Endpoints are ZeroMQ addresses. Who binds and who connects::
     trajectories   replay binds PULL      actors connect PUSH     (actor -> replay)
     batches        replay binds ROUTER    learner connects DEALER (learner asks, replay answers)
     weights        learner binds PUB      actors connect SUB      (learner -> actors)
+
+Every socket uses CURVE (encryption plus allow-listed client keys, see
+:mod:`disastervc.common.wire.security`) whenever an endpoint leaves loopback, unless told otherwise.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Literal
 
+from disastervc.common.cluster.hosts import HostConfig, check_hosts
 from disastervc.common.config.loader import build_dataclass
+from disastervc.common.wire.security import check_curve_settings
 from disastervc.common.wire.sockets import SocketConfig
 
 
@@ -27,6 +32,14 @@ class ClusterConfig:
     """Replay's ROUTER endpoint the learner asks for batches on."""
     weights: str = "tcp://127.0.0.1:5557"
     """Learner's PUB endpoint for versioned weights."""
+    curve: Literal["auto", "on", "off"] = "auto"
+    """CURVE on every socket: "auto" whenever any endpoint is not loopback (127.0.0.0/8, ::1, localhost,
+    ipc://, inproc://), "on" always, "off" never (with a non-loopback endpoint only together with
+    ``insecure_allow_plaintext``)."""
+    keys_dir: str | None = None
+    """Folder made by ``dvc-cluster keys DIR``; required whenever CURVE is on."""
+    insecure_allow_plaintext: bool = False
+    """Accept curve = "off" with endpoints off loopback: anyone on the path may read and inject messages."""
     sockets: SocketConfig = field(default_factory=SocketConfig)
     """High-water marks, LINGER, MAXMSGSIZE, timeouts, heartbeats and reconnect backoff."""
     republish_interval_s: float = 2.0
@@ -52,6 +65,17 @@ class ClusterConfig:
     competing for cores with the learner slow everyone."""
     learner_threads: int = 0
     """torch threads of the learner; 0 means the cores left after one per actor (at least 1)."""
+    hosts: tuple[HostConfig, ...] = ()
+    """The machines of a multi-host run (``[[cluster.hosts]]``, see :mod:`disastervc.common.cluster.hosts`):
+    which runs the replay, the learner and how many actors, reached over SSH. Empty: every process on
+    this host, on the endpoints above."""
+    base_port: int = 5555
+    """With hosts: the replay binds trajectories on base_port and batches on base_port + 1 of its
+    address, the learner weights on base_port + 2 of its own; /metrics ports follow from base_port + 3
+    (or from base_metrics_port when set)."""
+    metrics_bind: str | None = None
+    """With hosts: the interface the /metrics endpoints of remote hosts bind to ("0.0.0.0": all; or
+    per host ``metrics_bind``). Required for hosts reached over SSH, since loopback is not scrapable."""
 
     def __post_init__(self) -> None:
         for name in ("trajectories", "batches", "weights"):
@@ -59,6 +83,8 @@ class ClusterConfig:
             if not isinstance(address, str) or "://" not in address:
                 raise ValueError(f"cluster.{name} must be a ZeroMQ address like tcp://127.0.0.1:5555, "
                                  f"got {address!r}")
+        check_curve_settings(self)
+        check_hosts(self)  # hosts, ports, and CURVE on the endpoints a multi-host run really binds
         for name in ("republish_interval_s", "weights_wait_s", "restart_backoff_s", "stop_timeout_s",
                      "scrape_interval_s"):
             if not getattr(self, name) > 0:

@@ -129,7 +129,8 @@ class RateLimitedLogger:
             text = msg % args if args else msg
             if suppressed:
                 text = _note_suppressed(text, suppressed, self._limiter.interval_s)
-            self.logger.log(level, "%s", text, stacklevel=stacklevel)
+            # already rate-limited by key: the handlers' per-template limit must not merge the keys
+            self.logger.log(level, "%s", text, stacklevel=stacklevel, extra={_DECISION_ATTR: True})
         return admitted
 
 

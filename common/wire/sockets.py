@@ -31,6 +31,8 @@ from typing import Any, Generic, TypeVar
 
 import zmq
 
+from disastervc.common.wire.security import CurveKeys, apply_client, apply_server
+
 T = TypeVar("T")
 Clock = Callable[[], float]
 
@@ -58,6 +60,13 @@ class SocketConfig:
     """Interval between heartbeats (application and ZMTP)."""
     heartbeat_liveness: int = 3
     """Missed heartbeat intervals before a peer counts as dead (Paranoid Pirate)."""
+    zmtp_heartbeats: bool = False
+    """libzmq's own PING/PONG on TCP (HEARTBEAT_IVL/TIMEOUT from the two fields above). Off by default:
+    libzmq 4.3.5 can abort the process (``Assertion failed: !_io_error (src/stream_engine_base.cpp)``)
+    when a heartbeat timer fires on a connection whose peer just went away, which is exactly what a
+    restarted learner or replay does. Liveness is covered in the application instead: the learner
+    re-publishes weights every ``republish_interval_s`` and re-opens its batch socket (Lazy Pirate)
+    after ``heartbeat_liveness`` silent intervals."""
     reconnect_ivl_ms: int = 100
     """First reconnect delay after a connection drops."""
     reconnect_ivl_max_ms: int = 5000
@@ -88,7 +97,8 @@ def _is_bad_int(value: Any, minimum: int) -> bool:
 
 
 def make_socket(ctx: zmq.Context, zmq_type: int, config: SocketConfig, bind: str | None = None,
-                connect: str | None = None, *, subscribe: bytes = b"", zmtp_heartbeat: bool = True) -> zmq.Socket:
+                connect: str | None = None, *, subscribe: bytes = b"", zmtp_heartbeat: bool = True,
+                security: CurveKeys | None = None) -> zmq.Socket:
     """A socket with every option of ``config`` applied, then bound and/or connected.
 
     Options are set before bind/connect because HWMs apply to pipes created afterwards. A SUB
@@ -97,14 +107,22 @@ def make_socket(ctx: zmq.Context, zmq_type: int, config: SocketConfig, bind: str
     ``tcp://127.0.0.1:*`` picks a free port: read it back with :func:`bound_endpoint`. On PUB/SUB,
     a subscriber misses everything published before its subscription reached the publisher (the
     slow joiner): publishers of state re-send it, see :class:`RepublishTimer`.
+
+    ``security`` (see :mod:`.security`) makes a binding socket a CURVE server and a connecting one a
+    CURVE client; the binding process must also run :func:`.security.start_authenticator`, or libzmq
+    admits any client key.
     """
     if zmq_type not in _SUPPORTED_TYPES:
         raise ValueError(f"unsupported zmq socket type {zmq_type!r}")
     if bind is None and connect is None:
         raise ValueError("make_socket needs bind= or connect= (or both)")
+    if security is not None and bind is not None and connect is not None:
+        raise ValueError("a CURVE socket either binds (server) or connects (client), not both")
     sock = ctx.socket(zmq_type)
     try:
         _apply_options(sock, zmq_type, config, subscribe, zmtp_heartbeat)
+        if security is not None:
+            (apply_server if bind is not None else apply_client)(sock, security)
         if bind is not None:
             sock.bind(bind)
         if connect is not None:
@@ -126,7 +144,7 @@ def _apply_options(sock: zmq.Socket, zmq_type: int, config: SocketConfig, subscr
     sock.setsockopt(zmq.RECONNECT_IVL, config.reconnect_ivl_ms)
     sock.setsockopt(zmq.RECONNECT_IVL_MAX, config.reconnect_ivl_max_ms)
     # ZMTP PING/PONG: libzmq itself drops a TCP connection whose peer went silent (e.g. a killed host)
-    if zmtp_heartbeat:
+    if zmtp_heartbeat and config.zmtp_heartbeats:
         interval_ms = int(config.heartbeat_interval_s * 1000)
         sock.setsockopt(zmq.HEARTBEAT_IVL, interval_ms)
         sock.setsockopt(zmq.HEARTBEAT_TIMEOUT, interval_ms * config.heartbeat_liveness)

@@ -27,6 +27,7 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import weights_schema
+from disastervc.common.wire.security import load_service_keys
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
@@ -52,10 +53,11 @@ class ActorService:
         envs = BatchedDisasterSim(load_scene(train.scene), n_envs=n_envs, **train.sim_params)
         self.policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, self.algo, device="cpu")
         self.worker = RolloutWorker(envs, self.policy, self.algo.unroll_length, seed=train.seed * 1000 + actor_id)
-        self.context = zmq.Context.instance()
-        self.sub = make_socket(self.context, zmq.SUB, cluster.sockets, connect=cluster.weights)
+        self.context: zmq.Context = zmq.Context.instance()
+        self.keys = load_service_keys(cluster, client="actor")  # None: no CURVE (every endpoint on loopback)
+        self.sub = make_socket(self.context, zmq.SUB, cluster.sockets, connect=cluster.weights, security=self.keys)
         self.push = make_socket(self.context, zmq.PUSH, cluster.sockets, connect=cluster.trajectories,
-                                zmtp_heartbeat=False)  # the replay pushes back by not reading
+                                zmtp_heartbeat=False, security=self.keys)  # the replay pushes back by not reading
         self.sender = sender_id(f"actor{actor_id}")
         self.seq = 0
         self.newest_seen = 0

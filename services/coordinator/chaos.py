@@ -52,7 +52,7 @@ class FaultInjector:
 
     def _learner_updates(self) -> float:
         learner = self._processes().get("learner")
-        text = scrape_text("127.0.0.1", learner["metrics_port"]) if learner else None
+        text = scrape_text(learner.get("metrics_host", "127.0.0.1"), learner["metrics_port"]) if learner else None
         return total(parse_samples(text), "dvc_learner_updates_total") if text else -1.0
 
     def _run(self) -> None:

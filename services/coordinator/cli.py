@@ -12,6 +12,13 @@ import click
 from disastervc.common.algos.config import ALGO_NAMES
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.telemetry.logging_setup import setup_logging
+from disastervc.common.wire.security import (
+    AUTHORIZED_DIR_NAME,
+    CLIENT_KEY_NAMES,
+    SERVER_KEY_NAME,
+    CurveKeysError,
+    generate_keys,
+)
 from disastervc.services.coordinator.chaos import DEFAULT_TARGETS, FaultInjector, chaos_report
 from disastervc.services.coordinator.cluster import ClusterRun, RunResult, loopback_endpoints
 from disastervc.services.runtime import StopSignal, load_settings
@@ -75,7 +82,8 @@ def report_and_exit(result: RunResult) -> None:
 @main.command()
 @cluster_options
 def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool, **flags: Any) -> None:
-    """Train on this host with separate replay, learner and actor processes."""
+    """Train with separate replay, learner and actor processes, on this host or on the [[cluster.hosts]] of
+    the config (started over SSH)."""
     run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
     report_and_exit(run.run(StopSignal().install()))
 
@@ -99,3 +107,23 @@ def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, qu
     (result.run_dir / "chaos.md").write_text(report + "\n")
     click.echo(report)
     report_and_exit(result)
+
+
+@main.command("keys")
+@click.argument("keys_dir", type=click.Path(file_okay=False, path_type=Path))
+@click.option("--client", "clients", multiple=True, default=CLIENT_KEY_NAMES, show_default=True,
+              help="Client key pairs to make (repeatable); the services use 'actor' and 'learner'.")
+@click.option("--force", is_flag=True, help="Replace existing keys (every host then needs the new files).")
+def keys_command(keys_dir: Path, clients: tuple[str, ...], force: bool) -> None:
+    """Make CURVE key pairs in KEYS_DIR: the servers' pair (replay and learner), one pair per client
+    role, and the allow-list authorized_clients/. Then set [cluster] keys_dir = "KEYS_DIR"."""
+    try:
+        generate_keys(keys_dir, clients, force=force)
+    except (CurveKeysError, OSError) as exc:
+        raise click.ClickException(str(exc)) from None
+    click.echo(f"CURVE keys in {keys_dir}:")
+    click.echo(f"  {SERVER_KEY_NAME}.key + {SERVER_KEY_NAME}.key_secret  replay and learner hosts only")
+    for name in clients:
+        click.echo(f"  {name}.key + {name}.key_secret  {name} hosts (with {SERVER_KEY_NAME}.key)")
+    click.echo(f"  {AUTHORIZED_DIR_NAME}/  client public keys the servers accept (delete one to revoke it)")
+    click.echo(f"Set [cluster] keys_dir = \"{keys_dir}\"; keep *.key_secret files private (mode 0600).")

@@ -1,5 +1,11 @@
-"""One distributed run on this host: plan the processes, launch and supervise them, show progress,
-stop at the env-step budget or on a signal, evaluate the final checkpoint and write summary.json."""
+"""One distributed run: plan the processes, launch and supervise them, show progress, stop at the
+env-step budget or on a signal, evaluate the final checkpoint and write summary.json.
+
+Without ``[[cluster.hosts]]`` every process runs on this host on fresh loopback ports. With hosts,
+each runs on its host (over SSH where ``ssh_user`` is set, see :mod:`.hosts`) on ports counted from
+``cluster.base_port``; the run directory is the same absolute path on every host: the learner's
+checkpoints/ and tb/ are on the learner's host, the logs of remote processes come back into
+RUN_DIR/logs/NAME.stdout here, and each process's settings are in RUN_DIR/process-config/NAME.json."""
 
 from __future__ import annotations
 
@@ -14,6 +20,7 @@ from typing import Any
 
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.cluster.hosts import hosts_summary
 from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.metrics import MetricsRegistry, write_file_sd
@@ -21,6 +28,7 @@ from disastervc.common.training.checkpoint import latest_checkpoint, load_checkp
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.evaluation import evaluate_greedy
 from disastervc.common.training.progress import Progress
+from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
 from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
 
@@ -35,7 +43,10 @@ def free_port(host: str = "127.0.0.1") -> int:
 
 
 def loopback_endpoints(cluster: ClusterConfig) -> ClusterConfig:
-    """The cluster config with fresh free loopback ports for the three endpoints."""
+    """The cluster config with fresh free loopback ports for the three endpoints (a multi-host config
+    is returned as it is: its ports come from ``base_port``)."""
+    if cluster.hosts:
+        return cluster
     return replace(cluster, trajectories=f"tcp://127.0.0.1:{free_port()}",
                    batches=f"tcp://127.0.0.1:{free_port()}", weights=f"tcp://127.0.0.1:{free_port()}")
 
@@ -72,14 +83,22 @@ class ClusterRun:
         self.m_running = self.metrics.gauge("dvc_cluster_processes_running", "Child processes alive.")
         self.view = ClusterView()
         self.last_metrics_text: dict[str, str] = {}
+        self.process_configs: dict[Path, str] = {}
+        if cluster.hosts:
+            actors = 0 if self.synchronous else sum(host.actors for host in cluster.hosts)
+            if actors != train.actors:
+                log.info("the hosts run %d actors (train.actors = %d is not used)", actors, train.actors)
+            self.train = replace(self.train, actors=max(actors, 1))
 
     def plan(self) -> list[ProcessSpec]:
+        if self.cluster.hosts:
+            return self._plan_hosts()
         config_path = self.run_dir / "config.json"
         base = (sys.executable, "-m")
         common = ("--config", str(config_path))
         logs = self.run_dir / "logs"
         host = self.cluster.metrics_host
-        specs = []
+        specs: list[ProcessSpec] = []
 
         def port() -> int:
             return free_port(host) if self.cluster.base_metrics_port == 0 else \
@@ -103,15 +122,33 @@ class ClusterRun:
                                      logs / f"actor{index}.stdout", p, host))
         return specs
 
+    def _plan_hosts(self) -> list[ProcessSpec]:
+        """Every process on its host; each gets its own config file (its endpoints, its /metrics
+        interface), which a remote process's ssh command writes on its host."""
+        specs: list[ProcessSpec] = []
+        for planned in plan_processes(self.cluster, self.run_dir, self.synchronous):
+            text = json.dumps(loadable_config(self.train, planned.cluster), indent=1)
+            self.process_configs[planned.config_path] = text
+            specs.append(process_spec(planned, text, self.run_dir, grace_s=self.cluster.stop_timeout_s))
+        return specs
+
     def write_run_files(self, specs: list[ProcessSpec], coordinator_port: int) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config.json").write_text(json.dumps(loadable_config(self.train, self.cluster), indent=1))
+        for path, text in self.process_configs.items():
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(text + "\n")
         targets = [(s.host, s.metrics_port, {"service": s.service, "process": s.name}) for s in specs]
         targets.append((self.cluster.metrics_host, coordinator_port, {"service": "coordinator",
                                                                       "process": "coordinator"}))
         write_file_sd(self.run_dir / "prometheus_targets.json", targets)
 
     def run(self, stop) -> RunResult:  # noqa: ANN001 - StopSignal
+        if self.cluster.hosts:
+            check_remote_hosts(self.cluster)  # fail before anything starts, naming the host
+            for entry in hosts_summary(self.cluster.hosts):
+                log.info("host %s (%s): services %s, %d actors", entry["address"], entry["ssh"] or "this host",
+                         entry["services"], entry["actors"])
         specs = self.plan()
         coordinator_port = self.metrics.serve(self.metrics_port or 0, host=self.cluster.metrics_host)
         self.write_run_files(specs, coordinator_port)
@@ -170,6 +207,13 @@ class ClusterRun:
             "failed": failed, "last_training_episode": view.latest_episode,
         }
         summary["processes"] = self._process_report(supervisor)
+        if self.cluster.hosts:
+            # the learner's checkpoints are on its host: without a shared run directory the final
+            # evaluation below finds none, and the update count comes from its last scrape
+            summary["updates"] = view.count("dvc_learner_updates_total")
+            summary["hosts"] = hosts_summary(self.cluster.hosts)
+            for name, managed in supervisor.processes.items():
+                summary["processes"][name]["host"] = managed.spec.remote or managed.spec.host
         summary.update(self._final_evaluation())
         return summary
 

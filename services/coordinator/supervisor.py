@@ -2,6 +2,11 @@
 
 Children run in their own sessions, so a Ctrl-C in the terminal reaches only the coordinator, which
 then stops them in a chosen order (actors, learner, replay): SIGTERM, then SIGKILL after a timeout.
+
+A process on another host is its local ``ssh`` child (``ProcessSpec.remote``): it is signalled
+through the SSH session, by the lines ``TERM`` / ``KILL`` on its stdin that the remote wrapper
+(:data:`disastervc.services.coordinator.hosts.REMOTE_WRAPPER`) turns into signals; killing the
+local ssh closes that stdin, and the wrapper then stops the remote process too.
 """
 
 from __future__ import annotations
@@ -17,6 +22,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 log = logging.getLogger(__name__)
+REMOTE_KILL_WAIT_S = 2.0
+"""After asking a remote process to SIGKILL, how long its ssh gets to report the exit."""
 
 
 @dataclass(frozen=True)
@@ -31,6 +38,10 @@ class ProcessSpec:
     host: str = "127.0.0.1"
     restart_extra: tuple[str, ...] = ()
     """Flags added when the process is restarted (the learner resumes from its checkpoint)."""
+    remote: str | None = None
+    """``user@address`` when ``argv`` is the ssh command running the process on another host."""
+    cwd: str | None = None
+    """Working directory of a local process (None: the coordinator's)."""
 
 
 @dataclass
@@ -65,12 +76,15 @@ class Supervisor:
         spec.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(spec.log_path, "ab") as log_file:
             argv = list(spec.argv) + (list(spec.restart_extra) if managed.restarts else [])
+            # a remote process's stdin is the control channel of its wrapper (TERM / KILL, EOF)
             managed.popen = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
-                                             stdin=subprocess.DEVNULL, start_new_session=True,
+                                             stdin=subprocess.PIPE if spec.remote else subprocess.DEVNULL,
+                                             start_new_session=True, cwd=spec.cwd,
                                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
         managed.restart_at = None
         managed.pids.append(managed.popen.pid)
-        log.info("started %s (pid %d): log %s", spec.name, managed.popen.pid, spec.log_path)
+        where = f" on {spec.remote} via ssh" if spec.remote else ""
+        log.info("started %s%s (pid %d): log %s", spec.name, where, managed.popen.pid, spec.log_path)
         self._write_pids()
 
     def _write_pids(self) -> None:
@@ -78,7 +92,8 @@ class Supervisor:
         if self.pid_file is None:
             return
         live = {name: {"pid": m.popen.pid if m.popen else None, "service": m.spec.service,
-                       "restarts": m.restarts, "metrics_port": m.spec.metrics_port}
+                       "restarts": m.restarts, "metrics_port": m.spec.metrics_port,
+                       "metrics_host": m.spec.host, "remote": m.spec.remote}
                 for name, m in self.processes.items()}
         temporary = self.pid_file.with_suffix(".tmp")
         temporary.write_text(json.dumps(live, indent=1))
@@ -94,6 +109,7 @@ class Supervisor:
             code = managed.popen.poll() if managed.popen is not None else None
             if code is not None and managed.restart_at is None:
                 managed.exit_codes.append(code)
+                self._close_control(managed)
                 if code == 0:
                     managed.finished = True
                     continue
@@ -126,20 +142,47 @@ class Supervisor:
             self._wait(group, time.monotonic() + per_kind)
         leftover = list(self.processes.values())
         self._wait(leftover, deadline)
-        for managed in leftover:
-            if managed.popen is not None and managed.popen.poll() is None:
-                log.warning("%s did not stop in time: SIGKILL", managed.spec.name)
-                self._signal(managed, signal.SIGKILL)
-                managed.popen.wait(timeout=5)
+        stragglers = [m for m in leftover if m.popen is not None and m.popen.poll() is None]
+        for managed in stragglers:
+            log.warning("%s did not stop in time: SIGKILL", managed.spec.name)
+            self._signal(managed, signal.SIGKILL)
+        # a remote SIGKILL travels through the session; then the local ssh goes too, which the
+        # remote wrapper also answers with SIGKILL once its grace runs out
+        self._wait([m for m in stragglers if m.spec.remote], time.monotonic() + REMOTE_KILL_WAIT_S)
+        for managed in stragglers:
+            assert managed.popen is not None
+            if managed.popen.poll() is None:
+                self._kill_local(managed)
+            managed.popen.wait(timeout=5)
         for managed in leftover:
             if managed.popen is not None and managed.restart_at is None and not managed.finished:
                 managed.exit_codes.append(managed.popen.returncode)
+            self._close_control(managed)
 
     @staticmethod
     def _signal(managed: ManagedProcess, number: int) -> None:
+        if managed.popen is None or managed.popen.poll() is not None:
+            return
+        if managed.spec.remote and managed.popen.stdin is not None:
+            line = b"KILL\n" if number == signal.SIGKILL else b"TERM\n"
+            with contextlib.suppress(OSError):  # BrokenPipeError: the session just ended
+                managed.popen.stdin.write(line)
+                managed.popen.stdin.flush()
+            return
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(managed.popen.pid, number)  # the child's session: it and anything it started
+
+    @staticmethod
+    def _kill_local(managed: ManagedProcess) -> None:
         if managed.popen is not None and managed.popen.poll() is None:
             with contextlib.suppress(ProcessLookupError):
-                os.killpg(managed.popen.pid, number)  # the child's session: it and anything it started
+                os.killpg(managed.popen.pid, signal.SIGKILL)
+
+    @staticmethod
+    def _close_control(managed: ManagedProcess) -> None:
+        if managed.popen is not None and managed.popen.stdin is not None:
+            with contextlib.suppress(OSError):
+                managed.popen.stdin.close()
 
     @staticmethod
     def _wait(group: list[ManagedProcess], deadline: float) -> None:

@@ -35,6 +35,7 @@ from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import batch_schema
+from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
@@ -60,8 +61,11 @@ class LearnerService:
         if train.resume:
             self._resume()
         self.synchronous = synchronous
-        self.context = zmq.Context.instance()
-        self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights)
+        self.context: zmq.Context = zmq.Context.instance()
+        # a server for the actors (PUB) and a client of the replay (DEALER); None: no CURVE
+        self.keys = load_service_keys(cluster, server=True, client="learner")
+        self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
+        self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights, security=self.keys)
         self.dealer: zmq.Socket | None = None
         self.sender = sender_id("learner")
         self.seq = 0
@@ -128,7 +132,8 @@ class LearnerService:
     def _open_dealer(self) -> None:
         if self.dealer is not None:
             self.dealer.close(linger=0)
-        self.dealer = make_socket(self.context, zmq.DEALER, self.cluster.sockets, connect=self.cluster.batches)
+        self.dealer = make_socket(self.context, zmq.DEALER, self.cluster.sockets, connect=self.cluster.batches,
+                                  security=self.keys)
         for _ in range(self.cluster.batch_prefetch):
             self._request_batch()
 
@@ -148,7 +153,7 @@ class LearnerService:
             # decoded arrays are read-only views of the frames; torch wants memory it may write
             arrays = {k: np.array(v) for k, v in message.arrays.items() if k != "uses"}
             batch = TrajectoryBatch.from_arrays(arrays)
-            batch.validate(self.obs_shape, self.n_uvs * 3)
+            batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims)
         except ProtocolError as exc:
             self.m_rejected.labels(reason=exc.reason).inc()
             self.rejections.warning(exc.reason, "rejected a batch (%s): %s", exc.reason, exc.detail)
@@ -176,6 +181,8 @@ class LearnerService:
                 self.pub.close(linger=0)
                 if self.dealer is not None:
                     self.dealer.close(linger=0)
+                stop_authenticator(self.authenticator)  # after the server socket it guards
+                self.authenticator = None
 
     def _run_from_replay(self, stop, scalars: ScalarWriter) -> None:  # noqa: ANN001
         self._open_dealer()

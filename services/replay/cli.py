@@ -29,10 +29,10 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     try:
         algo = make_algo_config(settings.train.algo, **settings.train.algo_overrides)
         probe = BatchedDisasterSim(load_scene(settings.train.scene), n_envs=1, **settings.train.sim_params)
+        service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
+                                probe.n_uvs * 3, metrics, action_dims=probe.action_dims)
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
-                            probe.n_uvs * 3, metrics)
     service.run(StopSignal().install())
     metrics.stop()
     sys.exit(0)

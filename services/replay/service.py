@@ -25,6 +25,7 @@ from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import batch_request_schema, trajectory_schema
+from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
@@ -42,15 +43,21 @@ class ReplayService:
     """Owns the sockets around one RepetitiveReplay; ``run(stop)`` serves until ``stop.is_set()``."""
 
     def __init__(self, cluster: ClusterConfig, capacity: int, max_uses: int, obs_shape: tuple[int, ...],
-                 n_action_components: int, metrics: MetricsRegistry) -> None:
+                 n_action_components: int, metrics: MetricsRegistry,
+                 action_dims: tuple[int, ...] | None = None) -> None:
         self.cluster = cluster
+        self.action_dims = action_dims
         self.obs_shape = tuple(obs_shape)
         self.n_action_components = n_action_components
         self.replay: RepetitiveReplay[StoredBatch] = RepetitiveReplay(capacity, max_uses)
-        self.context = zmq.Context.instance()
+        self.context: zmq.Context = zmq.Context.instance()
+        self.keys = load_service_keys(cluster, server=True)  # None: no CURVE (every endpoint on loopback)
+        self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
         self.pull = make_socket(self.context, zmq.PULL, cluster.sockets, bind=cluster.trajectories,
-                                zmtp_heartbeat=False)  # it stops reading on purpose when full
-        self.router = make_socket(self.context, zmq.ROUTER, cluster.sockets, bind=cluster.batches)
+                                zmtp_heartbeat=False, security=self.keys)  # it stops reading on purpose when full
+        self.router = make_socket(self.context, zmq.ROUTER, cluster.sockets, bind=cluster.batches,
+                                  security=self.keys)
+        self.router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a vanished learner is an error, not a silent drop
         self.waiting: deque[bytes] = deque()
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components)
         self.request_schema = batch_request_schema()
@@ -72,6 +79,8 @@ class ReplayService:
         self.m_capacity.set(self.replay.capacity)
         self.m_uses = metrics.histogram("dvc_replay_uses_per_batch", "Uses a batch had when it was served.",
                                         buckets=tuple(float(k) for k in range(1, self.replay.max_uses + 1)))
+        self.m_stale = metrics.counter("dvc_replay_stale_requests_total",
+                                       "Requests dropped because their learner connection was gone.")
         self.m_waiting = metrics.gauge("dvc_replay_learner_requests_waiting", "Learner requests not yet answered.")
 
     def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
@@ -112,7 +121,7 @@ class ReplayService:
         try:
             message = decode(frames, self.trajectory_schema)
             batch = TrajectoryBatch.from_arrays(message.arrays)
-            batch.validate(self.obs_shape, self.n_action_components)
+            batch.validate(self.obs_shape, self.n_action_components, self.action_dims)
         except ProtocolError as exc:
             self._reject(exc.reason, exc.detail)
             return
@@ -151,16 +160,29 @@ class ReplayService:
             if stored is None:
                 return
             stored.uses += 1
-            identity = self.waiting.popleft()
             arrays = stored.batch.arrays()
             arrays["uses"] = np.full(stored.batch.n_sequences, stored.uses, dtype=np.int64)
             frames = encode("batch", arrays, {"actor_id": stored.actor_id, "sent_at": time.time()},
                             self._next_seq(), self.sender)
-            if send_message(self.router, [identity, *frames]):
+            if self._send_to_a_waiting_learner(frames):
                 self.m_served.inc()
                 self.m_uses.observe(stored.uses)
             self.m_occupancy.set(self.replay.occupancy)
             self.m_waiting.set(len(self.waiting))
+
+    def _send_to_a_waiting_learner(self, frames: list) -> bool:
+        """Offer the batch to the oldest request whose learner connection still exists: a learner that
+        reconnected (Lazy Pirate) left requests behind under an identity that is gone."""
+        while self.waiting:
+            identity = self.waiting.popleft()
+            try:
+                if send_message(self.router, [identity, *frames]):
+                    return True
+            except zmq.ZMQError as exc:
+                if exc.errno != zmq.EHOSTUNREACH:
+                    raise
+                self.m_stale.inc()
+        return False
 
     def _next_seq(self) -> int:
         self.seq += 1
@@ -169,6 +191,8 @@ class ReplayService:
     def close(self) -> None:
         self.pull.close(linger=0)
         self.router.close(linger=0)
+        stop_authenticator(self.authenticator)  # after the server sockets: it guards their handshakes
+        self.authenticator = None
         stats = self.replay.stats()
         log.info("replay stopped: added %d, served %d, dropped %d batches (%d transitions)",
                  stats.added_total, stats.served_total, stats.dropped_batches, stats.dropped_transitions)
