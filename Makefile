@@ -6,7 +6,7 @@ TORCH_VERSION ?= 2.13.0
 MAIN_STEPS ?= 100000
 STAMP := $(VENV)/.installed
 
-.PHONY: install test test-fast bench run lint typecheck clean
+.PHONY: install test-deps test test-fast bench run chaos lint typecheck clean
 
 # torch first and pinned: a loose torch requirement resolved on its own pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml setup.py
@@ -18,7 +18,13 @@ $(STAMP): pyproject.toml setup.py
 
 install: $(STAMP)
 
-test: install
+# What the deploy and multi-host tests check with: promtool, kubernetes-validate, kubectl, hadolint (deploy/),
+# and as root, sshd in two network namespaces (tests/netns/). Idempotent and quick once installed.
+test-deps: install
+	bash deploy/install-validators.sh $(VENV)
+	if [ "$$(id -u)" = 0 ] && command -v ip > /dev/null; then bash tests/netns/setup_hosts.sh; fi
+
+test: test-deps
 	$(BIN)/python -m pytest -q
 
 test-fast: install
@@ -29,6 +35,11 @@ bench: install
 
 run: install
 	$(BIN)/dvc-cluster up --actors 2 --scene city-earthquake --total-env-steps $(MAIN_STEPS) --run-dir runs/main
+
+# A bounded fault-injection run: kill -9 an actor, the learner and the replay in turn while training.
+chaos: install
+	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 40000 --run-dir runs/chaos --eval-episodes 1 \
+		--warmup-s 15 --interval-s 15
 
 lint: install
 	$(BIN)/ruff check .
