@@ -8,11 +8,11 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
+from polling import wait_for
 from prometheus_client.parser import text_string_to_metric_families
 
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
@@ -83,16 +83,6 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
     for name, entry in processes.items():
         assert entry["exit_codes"] == [0], name
         assert not any(alive(pid) for pid in entry["pids"]), name
-
-
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.5)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def metric(port: int, name: str, **labels: str) -> float:

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from polling import wait_for
 
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.cluster.hosts import HostConfig, host_endpoints, process_cluster
@@ -225,16 +226,6 @@ def namespace_processes(namespace: str) -> dict[int, str]:
         if comm != "sshd":
             found[pid] = cmdline
     return found
-
-
-def wait_for(predicate, timeout_s: float, what: str):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(0.5)
-    raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
 
 
 def scraped(address: str, port: int) -> dict:

@@ -26,6 +26,8 @@ from collections import Counter
 from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Any
 
+from disastervc.common.wire.security import host_is_loopback
+
 if TYPE_CHECKING:  # config.py imports this module
     from disastervc.common.cluster.config import ClusterConfig
 
@@ -178,18 +180,9 @@ def _check_metrics_bind(cluster: ClusterConfig, host: HostConfig, index: int) ->
                          f"cluster.hosts[{index}].metrics_bind nor cluster.metrics_bind is set: its /metrics "
                          f"endpoints would bind to loopback, where the coordinator cannot scrape them. Set "
                          f"metrics_bind = \"{host.address}\" (that host only) or \"0.0.0.0\" (every interface)")
-    if _is_loopback(bind):
+    if host_is_loopback(bind):
         raise ValueError(f"cluster.hosts[{index}] ({host.address}): metrics_bind = {bind!r} is loopback on a host "
                          "reached over SSH: the coordinator could not scrape it")
-
-
-def _is_loopback(host: str) -> bool:
-    if host.lower() == "localhost":
-        return True
-    try:
-        return ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return False
 
 
 def _is_ip(address: str) -> bool:

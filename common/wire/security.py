@@ -297,6 +297,11 @@ def _host_is_loopback(host_port: str) -> bool:
         host = host_port[1:].partition("]")[0]
     else:
         host = host_port.rpartition(":")[0] if ":" in host_port else host_port
+    return host_is_loopback(host)
+
+
+def host_is_loopback(host: str) -> bool:
+    """``localhost`` or an address in 127.0.0.0/8 or ::1 (a name other than localhost is not)."""
     if host.lower() == "localhost":
         return True
     try:
