@@ -9,7 +9,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).parent
-SCRIPTS = ("bench_sim.py", "bench_transport.py", "bench_learner.py")
+SCRIPTS = ("bench_sim.py", "bench_transport.py", "bench_learner.py", "bench_cluster.py")
 
 
 def main() -> int:

@@ -83,7 +83,8 @@ class ActorService:
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_blocked = metrics.counter("dvc_actor_send_blocked_total",
                                          "Send attempts that timed out because the replay pushed back.")
-        self.m_seconds = metrics.counter("dvc_actor_seconds_total", "Where the actor's time goes.", ("part",))
+        self.m_seconds = metrics.counter("dvc_actor_seconds_total", "Where the actor's time goes: env, policy, "
+                                         "encode, waiting (for the replay to take a batch), other.", ("part",))
 
     # -- weights --------------------------------------------------------------------------------------
     def _take_weights(self, timeout_ms: int) -> bool:
@@ -141,7 +142,9 @@ class ActorService:
                 encoded = time.perf_counter()
                 meta = {"actor_id": self.actor_id, "episodes": [_episode_meta(e) for e in finished]}
                 frames = encode("trajectory", batch.arrays(), meta, self._next_seq(), self.sender)
-                if self._send(frames, stop):
+                queued = time.perf_counter()
+                sent = self._send(frames, stop)
+                if sent:
                     self.m_sent.inc()
                 else:
                     self.m_dropped.labels(reason="stopped").inc()
@@ -149,7 +152,9 @@ class ActorService:
                 self.m_lag.set(self.newest_seen - self.policy.version)
                 self.m_seconds.labels(part="env").inc(timing.env_s)
                 self.m_seconds.labels(part="policy").inc(timing.policy_s)
-                self.m_seconds.labels(part="send").inc(done - encoded)
+                self.m_seconds.labels(part="encode").inc(queued - encoded)
+                # a send blocks while the replay pushes back (high-water mark): idle, not overhead
+                self.m_seconds.labels(part="waiting").inc(done - queued)
                 self.m_seconds.labels(part="other").inc(max(encoded - started - timing.env_s - timing.policy_s, 0))
         finally:
             self.sub.close(linger=0)
