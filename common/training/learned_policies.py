@@ -1,8 +1,10 @@
 """The learned algorithms as evaluation policies: ``dvc-eval --algo impala --checkpoint FILE``.
 
 :func:`register_learned_policies` adds ``drl-disastervc``, ``impala``, ``impact`` and ``ca2c`` to the
-evaluation registry; each loads a checkpoint written by the trainer or the learner service and acts
-greedily (the most likely action of every UV's every component).
+evaluation registry; each loads a checkpoint written by the trainer or the learner service and samples
+its actions from the trained stochastic policy with the episode's seed (``--policy-option greedy=true``
+takes the most likely action of every UV's every component instead; see
+:mod:`disastervc.common.training.evaluation` for why sampling is the default).
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from disastervc.common.training.checkpoint import CheckpointError, load_checkpoi
 class LearnedPolicy:
     """A checkpoint's acting model behind the evaluation Policy protocol."""
 
-    def __init__(self, policy: ActorPolicy, greedy: bool = True) -> None:
+    def __init__(self, policy: ActorPolicy, greedy: bool = False) -> None:
         self.policy = policy
         self.greedy = greedy
         self.generator = torch.Generator().manual_seed(0)
@@ -38,7 +40,7 @@ class LearnedPolicy:
         return actions[0]
 
 
-def load_learned_policy(algo: str, checkpoint: Path, device: str = "cpu", greedy: bool = True) -> LearnedPolicy:
+def load_learned_policy(algo: str, checkpoint: Path, device: str = "cpu", greedy: bool = False) -> LearnedPolicy:
     """The policy of ``checkpoint``, which must have been trained with ``algo``."""
     try:
         document = load_checkpoint(checkpoint, map_location="cpu")
@@ -57,7 +59,7 @@ def _builder(algo: str):  # noqa: ANN202 - a PolicyBuilder
         if unknown:
             raise PolicyError(f"algorithm {algo!r}: unknown option {', '.join(unknown)}; known: greedy")
         assert checkpoint is not None
-        return load_learned_policy(algo, checkpoint, device, greedy=bool(options.get("greedy", True)))
+        return load_learned_policy(algo, checkpoint, device, greedy=bool(options.get("greedy", False)))
     return build
 
 
@@ -66,4 +68,4 @@ def register_learned_policies() -> None:
     for name in ALGO_NAMES:
         if name not in POLICY_FACTORIES:
             register_policy(name, _builder(name), needs_checkpoint=True,
-                            description=f"{name} from a checkpoint, greedy actions")
+                            description=f"{name} from a checkpoint, sampled actions")

@@ -71,7 +71,7 @@ def report_and_exit(result: RunResult) -> None:
     click.echo(f"env steps {summary['env_steps']}, updates {summary['updates']}, episodes {summary['episodes']}, "
                f"weight version {summary['weight_version']}, {summary['wall_s']} s")
     if "zeta" in summary:
-        click.echo("greedy evaluation: " + ", ".join(f"{k} {summary[k]:.3f}"
+        click.echo("evaluation: " + ", ".join(f"{k} {summary[k]:.3f}"
                                                      for k in ("zeta", "sigma", "kappa", "xi", "energy_kj")))
     if summary["failed"]:
         click.echo(f"failed: {', '.join(summary['failed'])} (see {result.run_dir / 'logs'})", err=True)

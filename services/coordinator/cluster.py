@@ -26,7 +26,7 @@ from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.metrics import MetricsRegistry, write_file_sd
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
 from disastervc.common.training.config import TrainConfig
-from disastervc.common.training.evaluation import evaluate_greedy
+from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.progress import Progress
 from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
@@ -253,8 +253,8 @@ class ClusterRun:
                                   "weight_version": int(counters["weight_version"]), "checkpoint": str(path)}
         if self.train.eval_episodes > 0:
             policy = ActorPolicy.from_checkpoint(document["learner"])
-            evaluation = evaluate_greedy(policy, load_scene(self.train.scene), self.train.eval_episodes,
+            evaluation = evaluate_policy(policy, load_scene(self.train.scene), self.train.eval_episodes,
                                          self.train.sim_params)
             result.update(evaluation)
-            result["evaluation"] = {"episodes": self.train.eval_episodes, "greedy": True, **evaluation}
+            result["evaluation"] = {"episodes": self.train.eval_episodes, "greedy": False, **evaluation}
         return result

@@ -63,6 +63,6 @@ def main(config_file: Path | None, no_pc: bool, no_mhra: bool, heads: int | None
     click.echo(f"env steps {summary.env_steps}, updates {summary.updates}, episodes {summary.episodes}, "
                f"weight version {summary.weight_version}, {summary.wall_s:.0f} s")
     if evaluation:
-        click.echo("greedy evaluation: " + ", ".join(f"{k} {evaluation[k]:.3f}"
+        click.echo("evaluation: " + ", ".join(f"{k} {evaluation[k]:.3f}"
                                                      for k in ("zeta", "sigma", "kappa", "xi", "energy_kj")))
 
