@@ -117,7 +117,7 @@ def test_a_move_then_collect_slot_pays_flight_and_collection_energy():
 
 def test_a_move_through_an_obstacle_is_refused_and_penalised():
     box = ([350, 250, 0], [380, 350, 150])
-    env = DisasterSimEnv(make_scene([((900, 900, 0), 10.0)], [(300, 300, 100)], obstacles=[box]))
+    env = DisasterSimEnv(make_scene([((900, 900, 0), 10.0)], [(300, 300, 100)], obstacles=[box], penalty=1.0))
     env.reset(seed=0)
     _, reward, *_, info = env.step([2, 4, 4])  # +x by 100 m crosses the box
     np.testing.assert_allclose(info["uv_position_m"][0], [300, 300, 100])
@@ -137,7 +137,7 @@ def test_flying_along_a_wall_face_is_allowed():
 
 
 def test_a_move_past_the_workzone_edge_is_refused():
-    env = DisasterSimEnv(make_scene([((500, 500, 0), 10.0)], [(950, 500, 100)]))
+    env = DisasterSimEnv(make_scene([((500, 500, 0), 10.0)], [(950, 500, 100)], penalty=1.0))
     env.reset(seed=0)
     *_, info = env.step([2, 4, 4])  # x would be 1050
     assert info["uv_blocked"][0] and info["reward_penalty"] == 1.0
@@ -148,7 +148,7 @@ def test_a_move_past_the_workzone_edge_is_refused():
 
 def test_a_uv_that_cannot_pay_is_depleted_penalised_once_and_ends_the_episode():
     # e0 0.9 kJ pays one hover slot (0.5 kJ) but not a second.
-    env = DisasterSimEnv(make_scene([((300, 300, 0), 1e5)], [(300, 300, 40)], e0_kj=0.9))
+    env = DisasterSimEnv(make_scene([((300, 300, 0), 1e5)], [(300, 300, 40)], e0_kj=0.9, penalty=1.0))
     env.reset(seed=0)
     _, _, terminated, _, info = env.step(HOVER)
     first_collected = info["collected_mbit"]
@@ -190,7 +190,7 @@ def test_jain_fairness_and_efficiency_on_a_hand_made_split():
 
 
 def test_long_random_episodes_conserve_data_and_keep_metric_identities():
-    env = DisasterSimEnv("city-earthquake", T=150)
+    env = DisasterSimEnv("city-earthquake", T=150, penalty=0.5)
     env.action_space.seed(3)
     env.reset(seed=3)
     initial = env.scene.poi_data_mbit

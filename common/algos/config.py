@@ -82,7 +82,19 @@ class AlgoConfig:
     max_grad_norm: float = 40.0
     """Clip of the global gradient norm (IMPALA's 40); ``math.inf`` disables it."""
     reward_scale: float = 1.0
-    """The learner multiplies env rewards by this (the env itself never scales)."""
+    """The learner multiplies env rewards by this (the env itself never scales), before any
+    ``reward_normalization``."""
+    reward_normalization: bool = True
+    """Divide the (scaled) rewards by a running RMS of their discounted returns
+    (:mod:`~disastervc.common.algos.normalization`). Ours, on by default since the tiny-scene learning
+    test: eq 9's reward spans -1 a slot (refused moves) to 0.001 a slot (collection), and with the raw
+    reward the value head's -50 returns made every algorithm's policy deterministic (pushing into a
+    wall) within ~80 updates. It rescales, never shifts, so the optimal policy is unchanged."""
+    return_scale_decay: float = 0.99
+    """Per-batch decay of that running mean square (about the last 100 batches count). Ours."""
+    return_scale_floor: float = 0.01
+    """Smallest divisor of ``reward_normalization``, in reward units: a policy that earns nothing is not
+    amplified without bound. Ours: below the ~0.02 per-sequence return of hovering over one PoI."""
     conv_channels: tuple[int, int] = (32, 64)
     """Output channels of the two 3D convolutions (section 4.2.1). Ours, sized for speed."""
     attention_grid: tuple[int, int, int] = (5, 5, 5)
@@ -117,6 +129,10 @@ class AlgoConfig:
         for key, value in unit.items():
             if not 0.0 <= value <= 1.0:
                 raise ValueError(f"{key} must be in [0, 1], got {value}")
+        if not 0.0 <= self.return_scale_decay < 1.0:
+            raise ValueError(f"return_scale_decay must be in [0, 1), got {self.return_scale_decay}")
+        if not (self.return_scale_floor > 0 and math.isfinite(self.return_scale_floor)):
+            raise ValueError(f"return_scale_floor must be a finite number > 0, got {self.return_scale_floor}")
         if self.epsilon >= 1.0:
             raise ValueError(f"epsilon must be < 1 so that 1 - epsilon > 0, got {self.epsilon}")
         weights = {"value_loss_weight": self.value_loss_weight, "entropy_weight": self.entropy_weight,

@@ -20,6 +20,7 @@ from disastervc.common.algos import losses
 from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.config import AlgoConfig
 from disastervc.common.algos.distributions import flat_move_index, joint_log_prob
+from disastervc.common.algos.normalization import ReturnScale
 from disastervc.common.algos.objectives import PolicyTerms, pixel_control_term, policy_terms
 from disastervc.common.models.network import DisasterVCNet, build_model
 
@@ -46,6 +47,8 @@ class LearnerStats:
     """Mean raw env reward of the batch."""
     policy_lag: float
     """Mean of (current weight version - the version that acted)."""
+    return_scale: float
+    """What the scaled rewards were divided by (1 without ``reward_normalization``)."""
 
     def as_dict(self) -> dict[str, float]:
         return dataclasses.asdict(self)
@@ -73,6 +76,7 @@ class Learner:
         if config.needs_target_network:
             self.target_model = copy.deepcopy(self.model).requires_grad_(False).eval()
         self.optimizer = make_optimizer(config, list(self.model.parameters()))
+        self.return_scale = ReturnScale(config.return_scale_decay, config.return_scale_floor)
         self.updates = 0
         self.weight_version = 0
         self.target_synced_at = 0
@@ -81,7 +85,7 @@ class Learner:
     # -- Algorithm 2, lines 6-15 -------------------------------------------------------------------------
     def update(self, batch: TrajectoryBatch) -> LearnerStats:
         """One gradient step on ``batch`` (Algorithm 2, lines 6-9), then the target sync every t_tar."""
-        batch.validate(self.obs_shape, self.n_uvs * len(self.action_dims))
+        batch.validate(self.obs_shape, self.n_uvs * len(self.action_dims), self.action_dims)
         data = {name: torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
                 for name, array in batch.arrays().items()}
         T, B = batch.unroll_length, batch.n_sequences
@@ -96,7 +100,8 @@ class Learner:
             entropy=loss_terms.entropy.item(), pc_loss=loss_terms.pixel_control.item(), grad_norm=grad_norm,
             mean_ratio=terms.mean_ratio, clip_fraction=terms.clip_fraction, transitions=float(T * B),
             mean_reward=float(batch.rewards.mean()),
-            policy_lag=float(np.mean(self.weight_version - batch.weight_version)))
+            policy_lag=float(np.mean(self.weight_version - batch.weight_version)),
+            return_scale=self.return_scale.scale if self.config.reward_normalization else 1.0)
 
     def _losses(self, data: dict[str, torch.Tensor], T: int, B: int) -> tuple[losses.LossTerms, PolicyTerms]:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
@@ -110,6 +115,9 @@ class Learner:
                                      self.action_dims)
         rewards = data["rewards"] * self.config.reward_scale
         discounts = self.config.gamma * (~data["dones"]).to(rewards.dtype)
+        if self.config.reward_normalization:
+            self.return_scale.update(rewards, discounts)
+            rewards = rewards / self.return_scale.scale
         terms = policy_terms(self.config, learner_logp, data["behaviour_logp"], target_logp, rewards,
                              discounts, values)
         pc_loss = torch.zeros((), device=self.device)
@@ -174,6 +182,7 @@ class Learner:
             "model": self.model.state_dict(),
             "target": None if self.target_model is None else self.target_model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "return_scale": self.return_scale.state_dict(),
             "counters": {"updates": self.updates, "weight_version": self.weight_version,
                          "target_synced_at": self.target_synced_at, "published_at": self.published_at},
         }
@@ -193,6 +202,8 @@ class Learner:
         if self.target_model is not None:
             self.target_model.load_state_dict(state["target"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if "return_scale" in state:  # older checkpoints have none: start the average afresh
+            self.return_scale.load_state_dict(state["return_scale"])
         counters = state["counters"]
         self.updates = int(counters["updates"])
         self.weight_version = int(counters["weight_version"])

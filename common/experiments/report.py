@@ -63,9 +63,9 @@ def _header(result: ExperimentResult) -> list[str]:
         f"torch {machine['torch']}, device {machine['device']}{gpu}",
         f"- Started {result.started_utc}; wall time {result.wall_s:,.1f} s for {len(result.runs)} run(s)", "",
         "## How to read this", "",
-        "Each cell of ours is the mean ± standard deviation over the evaluation episodes (greedy actions "
-        "for the learned algorithms) of one training run with one seed; the paper's are means over 50 "
-        "episodes after far longer training. zeta, sigma, kappa, xi are eqs 4-7 (higher is better except "
+        "Each cell of ours is the mean ± standard deviation over the evaluation episodes (actions sampled "
+        "with a fixed seed for the learned algorithms) of one training run with one seed; the paper's are "
+        "means over 50 episodes after far longer training. zeta, sigma, kappa, xi are eqs 4-7 (higher is better except "
         "sigma); energy is the UVs' total e_T in kJ."
         + (" **At the smoke and cpu presets the learned algorithms are far from converged** (a few hundred "
            "to 150k env steps, not millions), so their numbers say the pipeline works, not how good the "

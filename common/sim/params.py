@@ -63,10 +63,13 @@ class SimParams:
     """Divisions of the azimuth over [-pi, pi): every 45 degrees, 0 along +x."""
     n_distance: int = 5
     """Divisions of the move length over [0, l_max_m]; index 0 hovers."""
-    penalty: float = 1.0
+    penalty: float = 0.0
     """rho_t of eq 9 per event: a UV whose move was refused (obstacle or workzone edge), or a UV
-    that runs out of energy (once). Of the order of the reward of collecting one 10 Mbit PoI at
-    full flight cost (10 Mbit / 7.9 kJ)."""
+    that runs out of energy (once). Default 0, measured: since dropped data stays at the PoI, the
+    collection term earns only 0.001-0.1 a slot (it is multiplied by 1 - drop share, near 0.1 while
+    most PoIs hold data), and with any penalty from 0.02 up every learner we trained on the tiny scene
+    settled on hovering at the start instead of learning to avoid walls. A refused move still costs
+    its slot (the UV stays put). Set e.g. ``penalty=1.0`` for the strict form of eq 9."""
 
     def __post_init__(self) -> None:
         for name in ("T", "n_serviced", "n_polar", "n_azimuth", "n_distance"):

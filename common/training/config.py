@@ -31,7 +31,8 @@ class TrainConfig:
     checkpoint_every_updates: int = 200
     """Write a checkpoint every this many learner updates (and always at the end)."""
     eval_episodes: int = 3
-    """Greedy evaluation episodes at the end; their mean metrics go into summary.json. 0 skips it."""
+    """Evaluation episodes at the end (actions sampled with a fixed seed); their mean metrics go into
+    summary.json. 0 skips it."""
     resume: bool = False
     """Continue from the newest checkpoint in run_dir/checkpoints (counters, weights, optimizer)."""
     algo_overrides: dict[str, Any] = field(default_factory=dict)

@@ -23,7 +23,7 @@ from disastervc.common.sim.scene import load_scene
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
-from disastervc.common.training.evaluation import evaluate_greedy
+from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
@@ -107,25 +107,12 @@ class SerialTrainer:
         (self.run_dir / "config.json").write_text(json.dumps(
             {"train": self.config.to_dict(), "algo": self.algo.to_dict(),
              "sim": self.scene.sim_params(**self.config.sim_params).to_dict()}, indent=1) + "\n")
-        updates_per_batch = self.algo.b_K if self.algo.use_rer else 1
         started = time.perf_counter()
         last_checkpoint = self.learner.updates
         with ScalarWriter(self.run_dir / "tb") as scalars, Progress(
                 self.config.total_env_steps, initial=self.env_steps, enabled=self.show_progress) as progress:
             while self.env_steps < self.config.total_env_steps:
-                for worker in self.workers:
-                    batch, finished, _ = worker.collect()
-                    self.env_steps += batch.n_transitions
-                    self.tracker.add(finished)
-                    self.replay.add(batch, batch.n_transitions)
-                stats: dict[str, float] = {}
-                for _ in range(updates_per_batch * len(self.workers)):
-                    item = self.replay.sample()
-                    if item is None:
-                        break
-                    stats = stats_to_dict(self.learner.update(item))
-                    if self.learner.should_publish():
-                        self._broadcast(*self.learner.publish_weights())
+                stats = self.train_round()
                 scalars.add_many("learner", stats, self.env_steps)
                 scalars.add_many("episode", self.tracker.means(), self.env_steps)
                 progress.update(self.env_steps, self.learner.updates, self.tracker.episodes, self.tracker.means())
@@ -142,8 +129,31 @@ class SerialTrainer:
         (self.run_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n")
         return summary
 
+    def train_round(self) -> dict[str, float]:
+        """Each worker in turn unrolls once, its batch goes into the replay, and the learner takes the
+        batch's share of updates (b_K with RER, else 1) right away. Updating after each batch, rather
+        than after all workers, matters without RER: the one-slot queue would let the second worker's
+        batch evict the first one unserved, wasting half the experience. Returns the last update's stats."""
+        updates_per_batch = self.algo.b_K if self.algo.use_rer else 1
+        stats: dict[str, float] = {}
+        for worker in self.workers:
+            batch, finished, _ = worker.collect()
+            self.env_steps += batch.n_transitions
+            self.tracker.add(finished)
+            self.replay.add(batch, batch.n_transitions)
+            for _ in range(updates_per_batch):
+                item = self.replay.sample()
+                if item is None:
+                    break
+                stats = stats_to_dict(self.learner.update(item))
+                if self.learner.should_publish():
+                    self._broadcast(*self.learner.publish_weights())
+        return stats
+
     def _evaluate(self) -> dict[str, float]:
         if self.config.eval_episodes == 0:
             return {}
+        # sampled with a fixed seed, not argmax: see disastervc.common.training.evaluation
         policy = self.workers[0].policy
-        return evaluate_greedy(policy, self.scene, self.config.eval_episodes, self.config.sim_params)
+        return evaluate_policy(policy, self.scene, self.config.eval_episodes, self.config.sim_params,
+                               greedy=False, seed=self.config.seed)
