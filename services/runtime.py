@@ -19,9 +19,8 @@ from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.settings import resolve_train_config
 
-EXIT_OK = 0
-EXIT_USER_ERROR = 2
 EXIT_NO_WEIGHTS = 3
+"""An actor that got no weights within ``weights_wait_s`` exits with this."""
 
 
 @dataclass

@@ -55,8 +55,9 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] >= 3600 and summary["episodes"] >= 3600 // 60 - 4  # 4 envs, T = 60
     assert summary["updates"] > 0 and summary["weight_version"] > 1
-    for key in ("zeta", "sigma", "kappa", "xi"):
-        assert 0.0 <= summary[key] <= 1.0 or key == "xi"
+    for key in ("zeta", "sigma", "kappa"):
+        assert 0.0 <= summary[key] <= 1.0
+    assert summary["xi"] >= 0.0 and summary["energy_kj"] > 0.0
     processes = summary["processes"]
     # trajectories from both actors reached the learner
     assert set(processes["learner"]["batches_by_actor"]) == {"0", "1"}

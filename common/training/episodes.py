@@ -27,13 +27,6 @@ class EpisodeTracker:
             while len(self._recent) > self.window:
                 self._recent.popleft()
 
-    def add_values(self, values: dict[str, float]) -> None:
-        """Add one finished episode given as metric name -> value (from a remote actor)."""
-        self.episodes += 1
-        self._recent.append({name: float(values[name]) for name in METRIC_NAMES if name in values})
-        while len(self._recent) > self.window:
-            self._recent.popleft()
-
     def means(self) -> dict[str, float]:
         """Mean of each metric over the recent episodes; empty before the first episode ends."""
         if not self._recent:

@@ -6,7 +6,7 @@ component at (0.3, 0.175, 0.175, 0.175, 0.175) puts 70% on flying, yet its mode 
 scene a trained CA2C policy collected zeta 0.72 when sampled and 0.42 when greedy; a DRL-DisasterVC
 policy 0.6 against 0.08 (hover over the start). So the trainer scores the policy it trained, a
 stochastic one, by sampling from it with a fixed seed (reproducible: the same weights, seed and
-episodes give the same numbers). ``greedy=True`` (and :func:`evaluate_greedy`) keep the argmax.
+episodes give the same numbers). ``greedy=True`` keeps the argmax.
 """
 
 from __future__ import annotations
@@ -44,16 +44,3 @@ def evaluate_policy(policy: ActorPolicy, scene: Scene, episodes: int, sim_params
     """Mean final metrics (eqs 4-7, energy, return) of :func:`run_episodes`."""
     finished = run_episodes(policy, scene, episodes, sim_params, greedy=greedy, seed=seed)
     return {name: float(np.mean([getattr(e, name) for e in finished])) for name in EVAL_METRICS}
-
-
-def run_greedy_episodes(policy: ActorPolicy, scene: Scene, episodes: int,
-                        sim_params: dict[str, Any]) -> list[FinishedEpisode]:
-    """:func:`run_episodes` with the policy's most likely actions."""
-    return run_episodes(policy, scene, episodes, sim_params, greedy=True)
-
-
-def evaluate_greedy(policy: ActorPolicy, scene: Scene, episodes: int, sim_params: dict[str, Any]
-                    ) -> dict[str, float]:
-    """:func:`evaluate_policy` with the policy's most likely actions (see the module docstring for why
-    the trainer samples instead)."""
-    return evaluate_policy(policy, scene, episodes, sim_params, greedy=True)

@@ -94,7 +94,8 @@ def chaos_report(injections: list[Injection], summary: dict[str, Any]) -> str:
         "",
         f"restarts: {summary.get('restarts', {})}",
         f"trajectory batches sent {summary.get('trajectory_batches_sent', 0)}, received "
-        f"{summary.get('trajectory_batches_received', 0)}, lost in flight {summary.get('batches_lost_in_flight', 0)}",
+        f"{summary.get('trajectory_batches_received', 0)}, not received {summary.get('batches_not_received', 0)} "
+        "(lost with a killed replay, or still queued in sockets at the end)",
         f"learner updates at the end: {summary.get('updates', 0)}, weight version {summary.get('weight_version', 0)}",
     ]
     return "\n".join(lines)

@@ -200,7 +200,8 @@ class ClusterRun:
             "updates": 0, "weight_version": view.weight_version, "wall_s": round(wall_s, 1),
             "trajectory_batches_sent": sent, "trajectory_batches_received": received,
             "messages_rejected": view.count("dvc_messages_rejected_total"),
-            "batches_lost_in_flight": max(sent - received - view.count("dvc_messages_rejected_total"), 0),
+            # sent but never taken by the replay: lost with a killed replay, or still queued at the end
+            "batches_not_received": max(sent - received - view.count("dvc_messages_rejected_total"), 0),
             "replay_batches_dropped": view.count("dvc_replay_batches_dropped_total"),
             "replay_batches_served": view.count("dvc_replay_batches_served_total"),
             "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},

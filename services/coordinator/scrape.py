@@ -59,7 +59,6 @@ class ClusterView:
     counters: dict[str, MonotonicTotal] = field(default_factory=dict)
     latest_episode: dict[str, float] = field(default_factory=dict)
     weight_version: int = 0
-    learner_updates: float = 0.0
 
     COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
                 "dvc_trajectory_batches_received_total", "dvc_messages_rejected_total",
