@@ -80,6 +80,15 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
     assert checkpoint["learner"]["counters"]["updates"] == summary["updates"]
     assert list((run_dir / "tb").glob("events.out.tfevents.*"))
     assert json.loads((run_dir / "config.json").read_text())["train"]["scene"] == "tiny"
+    # the timeline: counters never go back, and both actors' finished episodes were reported
+    timeline = [json.loads(line) for line in (run_dir / "timeline.jsonl").read_text().splitlines()]
+    steps = [line["env_steps"] for line in timeline]
+    assert steps == sorted(steps) and steps[-1] >= 3600
+    assert timeline[-1]["transitions"] > 0
+    reported = {name for line in timeline for name in line["episode_reports"]}
+    assert reported == {"actor0", "actor1"}
+    assert all(0.0 <= r["zeta"] <= 1.0 and r["xi"] >= 0.0
+               for line in timeline for r in line["episode_reports"].values())
     # no process left running, and all stopped cleanly
     for name, entry in processes.items():
         assert entry["exit_codes"] == [0], name

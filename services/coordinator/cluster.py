@@ -16,7 +16,7 @@ import sys
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
@@ -34,6 +34,8 @@ from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
 
 log = logging.getLogger(__name__)
 STOP_ORDER = ("actor", "learner", "replay")
+TIMELINE_FILE = "timeline.jsonl"
+"""RUN_DIR file of one line per scrape (see ``ClusterRun._write_timeline``)."""
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -168,18 +170,24 @@ class ClusterRun:
         return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
 
     def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
-        with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress:
+        started = time.perf_counter()
+        with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress, \
+                (self.run_dir / TIMELINE_FILE).open("a") as timeline:
             while not stop.wait(self.cluster.scrape_interval_s):
                 failed = supervisor.poll()
                 if failed:
                     log.error("%s crashed more than %d times: stopping the run", ", ".join(failed),
                               self.cluster.restart_budget)
                     return failed
+                reports = {}
                 for spec in specs:
                     text = scrape_text(spec.host, spec.metrics_port)
                     if text is not None:
                         self.last_metrics_text[spec.name] = text
-                        self.view.update(spec.name, parse_samples(text))
+                        report = self.view.update(spec.name, parse_samples(text))
+                        if report is not None:
+                            reports[spec.name] = report
+                self._write_timeline(timeline, time.perf_counter() - started, reports)
                 env_steps = self.view.count("dvc_env_steps_total")
                 self.m_env_steps.set(env_steps)
                 self.m_running.set(supervisor.running())
@@ -189,6 +197,17 @@ class ClusterRun:
                     log.info("env-step budget reached (%d)", env_steps)
                     return []
         return []
+
+    def _write_timeline(self, timeline: TextIO, wall_s: float, reports: dict[str, dict[str, float]]) -> None:
+        """One JSON line per scrape: the run's counters and the episodes finished since the last one
+        (each process's newest; the curves of ``timeline.jsonl`` that a cluster run is read by)."""
+        view = self.view
+        line = {"wall_s": round(wall_s, 2), "env_steps": view.count("dvc_env_steps_total"),
+                "updates": view.count("dvc_learner_updates_total"),
+                "transitions": view.count("dvc_learner_transitions_total"),
+                "episodes": view.count("dvc_episodes_total"), "episode_reports": reports}
+        timeline.write(json.dumps(line) + "\n")
+        timeline.flush()
 
     def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
         view = self.view

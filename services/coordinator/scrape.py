@@ -59,23 +59,29 @@ class ClusterView:
     counters: dict[str, MonotonicTotal] = field(default_factory=dict)
     latest_episode: dict[str, float] = field(default_factory=dict)
     weight_version: int = 0
+    _episodes_seen: dict[str, float] = field(default_factory=dict)
 
     COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
                 "dvc_trajectory_batches_received_total", "dvc_messages_rejected_total",
                 "dvc_trajectory_batches_dropped_total", "dvc_replay_batches_dropped_total",
-                "dvc_replay_batches_served_total", "dvc_learner_updates_total")
+                "dvc_replay_batches_served_total", "dvc_learner_updates_total", "dvc_learner_transitions_total")
 
-    def update(self, process: str, samples: Samples | None) -> None:
+    def update(self, process: str, samples: Samples | None) -> dict[str, float] | None:
+        """Fold in one scrape of ``process``; returns that process's latest episode metrics when it
+        finished an episode since its previous scrape (None otherwise)."""
         if samples is None:
-            return
+            return None
         for name in self.COUNTERS:
             self.counters.setdefault(name, MonotonicTotal()).observe(process, total(samples, name))
-        if total(samples, "dvc_episodes_total") > 0:
-            for key, name in EPISODE_GAUGES.items():
-                if name in samples:
-                    self.latest_episode[key] = total(samples, name)
         if "dvc_learner_weight_version" in samples:
             self.weight_version = int(total(samples, "dvc_learner_weight_version"))
+        episodes = total(samples, "dvc_episodes_total")
+        if episodes <= 0 or episodes == self._episodes_seen.get(process):
+            return None
+        self._episodes_seen[process] = episodes
+        report = {key: total(samples, name) for key, name in EPISODE_GAUGES.items() if name in samples}
+        self.latest_episode.update(report)
+        return report
 
     def count(self, name: str) -> int:
         counter = self.counters.get(name)
