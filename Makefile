@@ -6,7 +6,11 @@ TORCH_VERSION ?= 2.13.0
 MAIN_STEPS ?= 100000
 STAMP := $(VENV)/.installed
 
-.PHONY: install test-deps test test-fast bench run chaos lint typecheck clean
+RLLIB_VENV := bench/.venv-rllib
+RLLIB_STAMP := $(RLLIB_VENV)/.installed
+RAY_VERSION ?= 2.58.0
+
+.PHONY: install test-deps test test-fast bench bench-quick bench-rllib-env run chaos lint typecheck clean
 
 # torch first and pinned: a loose torch requirement resolved on its own pulls a multi-GB CUDA build.
 $(STAMP): pyproject.toml setup.py
@@ -30,8 +34,23 @@ test: test-deps
 test-fast: install
 	$(BIN)/python -m pytest -q -m "not slow"
 
-bench: install
+# RLlib is a point of comparison for the bench, never a dependency: it gets its own environment.
+$(RLLIB_STAMP): pyproject.toml setup.py
+	test -x $(RLLIB_VENV)/bin/python || $(PY) -m venv $(RLLIB_VENV)
+	$(RLLIB_VENV)/bin/pip install --quiet --upgrade pip
+	$(RLLIB_VENV)/bin/pip install --quiet torch==$(TORCH_VERSION)
+	$(RLLIB_VENV)/bin/pip install --quiet 'ray[rllib]==$(RAY_VERSION)'
+	$(RLLIB_VENV)/bin/pip install --quiet -e .
+	touch $(RLLIB_STAMP)
+
+bench-rllib-env: $(RLLIB_STAMP)
+
+# About 25 minutes; writes bench/results.json and bench/RESULTS.md. Run it on an otherwise idle machine.
+bench: install bench-rllib-env
 	$(BIN)/python bench/run_all.py
+
+bench-quick: install bench-rllib-env
+	$(BIN)/python bench/run_all.py --quick
 
 run: install
 	$(BIN)/dvc-cluster up --actors 2 --scene city-earthquake --total-env-steps $(MAIN_STEPS) --run-dir runs/main
@@ -48,4 +67,4 @@ typecheck: install
 	$(BIN)/mypy common services disastervc
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
+	rm -rf $(VENV) $(RLLIB_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

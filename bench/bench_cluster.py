@@ -1,29 +1,53 @@
-"""End to end: env steps/s consumed by the learner in `dvc-cluster up` with N actors, and where each
-process's time goes (env stepping and network compute against framework overhead).
+"""End to end: env steps/s consumed by the learner in `dvc-cluster up` with N actors, where each process's
+time and memory go, and the wall time the cluster takes to reach a fixed xi on the tiny scene.
 
-Run: ``.venv/bin/python bench/bench_cluster.py [--actors 2] [--env-steps 6000] [--scene city-earthquake]``;
-writes bench/results_cluster.json. It starts a real cluster (separate processes, loopback ZeroMQ).
+Run: ``.venv/bin/python bench/bench_cluster.py [--actors 1 2 4] [--env-steps 6000] [--algo impact]
+[--xi-target 0.003]``; writes bench/results_cluster.json. It starts real clusters (separate processes,
+loopback ZeroMQ) and reads their ``summary.json``, ``metrics/*.prom`` and ``timeline.jsonl``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import signal
 import subprocess
 import sys
 import tempfile
+import time
+from collections import deque
 from pathlib import Path
+from typing import Any
 
 from disastervc.services.coordinator.scrape import parse_samples, total
 
 RESULTS_PATH = Path(__file__).with_name("results_cluster.json")
+XI_WINDOW = 10
+"""Episode reports averaged for the time-to-xi criterion (RLlib's side: its last 10 episodes)."""
 
 
-def run_cluster(actors: int, env_steps: int, scene: str, run_dir: Path) -> dict:
-    subprocess.run([sys.executable, "-m", "disastervc.services.coordinator", "up", "--scene", scene,
-                    "--actors", str(actors), "--total-env-steps", str(env_steps), "--run-dir", str(run_dir),
-                    "--eval-episodes", "0", "--quiet"], check=True, capture_output=True, timeout=1800)
-    return json.loads((run_dir / "summary.json").read_text())
+def cluster_command(algo: str, actors: int, env_steps: int, scene: str, run_dir: Path) -> list[str]:
+    return [sys.executable, "-m", "disastervc.services.coordinator", "up", "--algo", algo, "--scene", scene,
+            "--actors", str(actors), "--total-env-steps", str(env_steps), "--run-dir", str(run_dir),
+            "--eval-episodes", "0", "--quiet"]
+
+
+def read_timeline(run_dir: Path) -> list[dict[str, Any]]:
+    path = run_dir / "timeline.jsonl"
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def steady_rates(timeline: list[dict[str, Any]]) -> dict[str, float]:
+    """Env steps/s sampled and learner transitions/s from the first update to the last scrape (process
+    start-up and the first batch left out, as on RLlib's side)."""
+    started = next((line for line in timeline if line["updates"] > 0), None)
+    if started is None or timeline[-1]["wall_s"] <= started["wall_s"]:
+        return {"sampled_env_steps_per_s": 0.0, "trained_env_steps_per_s": 0.0}
+    span = timeline[-1]["wall_s"] - started["wall_s"]
+    return {"sampled_env_steps_per_s": (timeline[-1]["env_steps"] - started["env_steps"]) / span,
+            "trained_env_steps_per_s": (timeline[-1]["transitions"] - started["transitions"]) / span}
 
 
 def process_figures(run_dir: Path, name: str) -> dict:
@@ -46,37 +70,90 @@ def process_figures(run_dir: Path, name: str) -> dict:
     return figures
 
 
+def throughput_run(algo: str, actors: int, env_steps: int, scene: str) -> dict[str, Any]:
+    with tempfile.TemporaryDirectory() as folder:
+        run_dir = Path(folder) / "run"
+        subprocess.run(cluster_command(algo, actors, env_steps, scene, run_dir), check=True, capture_output=True,
+                       timeout=1800)
+        summary = json.loads((run_dir / "summary.json").read_text())
+        processes = {name: process_figures(run_dir, name) for name in summary["processes"]}
+        timeline = read_timeline(run_dir)
+    learner = processes["learner"]
+    return {"algo": algo, "actors": actors, "wall_s": summary["wall_s"], "env_steps_sent": summary["env_steps"],
+            "consumed_env_steps_per_s": learner["transitions"] / summary["wall_s"], **steady_rates(timeline),
+            "updates": summary["updates"], "processes": processes,
+            "rss_total_bytes": sum(p["rss_bytes"] for p in processes.values())}
+
+
+def time_to_xi(algo: str, actors: int, scene: str, xi_target: float, seconds: float) -> dict[str, Any]:
+    """Train until the mean of the last XI_WINDOW episode reports reaches ``xi_target`` (or ``seconds``
+    pass), timed from the coordinator's start; the cluster is stopped with SIGINT like a user's Ctrl-C."""
+    with tempfile.TemporaryDirectory() as folder:
+        run_dir = Path(folder) / "run"
+        process = subprocess.Popen(cluster_command(algo, actors, 10**9, scene, run_dir),
+                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        reached, curve, recent, seen = None, [], deque(maxlen=XI_WINDOW), 0
+        deadline = time.monotonic() + seconds
+        try:
+            while time.monotonic() < deadline and reached is None and process.poll() is None:
+                time.sleep(1.0)
+                timeline = read_timeline(run_dir)
+                for line in timeline[seen:]:
+                    for report in line["episode_reports"].values():
+                        recent.append(report["xi"])
+                        curve.append([line["wall_s"], line["env_steps"], report["xi"]])
+                        if len(recent) == XI_WINDOW and sum(recent) / XI_WINDOW >= xi_target and reached is None:
+                            reached = line["wall_s"]
+                seen = len(timeline)
+        finally:
+            process.send_signal(signal.SIGINT)
+            try:
+                process.wait(timeout=120)
+            except subprocess.TimeoutExpired:
+                process.kill()
+                process.wait()
+    return {"algo": algo, "actors": actors, "scene": scene, "xi_target": xi_target, "seconds_cap": seconds,
+            "seconds_to_xi": reached, "xi_curve": curve}
+
+
+def print_report(results: dict[str, Any]) -> None:
+    print(f"scene {results['scene']}, algo {results['algo']}; consumed = learner transitions / wall (start-up and "
+          f"shutdown included); steady = from the first update on")
+    print(f"{'actors':>6} {'consumed/s':>10} {'steady sampled/s':>16} {'updates':>8} | {'process':<8} {'RSS MB':>7} "
+          f"{'CPU s':>6} {'overhead':>9}")
+    for run in results["runs"]:
+        for index, (name, figures) in enumerate(run["processes"].items()):
+            head = (f"{run['actors']:>6} {run['consumed_env_steps_per_s']:>10,.0f} "
+                    f"{run['sampled_env_steps_per_s']:>16,.0f} {run['updates']:>8}" if index == 0 else " " * 43)
+            overhead = f"{figures['overhead_share']:.1%}" if "overhead_share" in figures else "-"
+            print(f"{head} | {name:<8} {figures['rss_bytes'] / 2**20:>7,.0f} {figures['cpu_s']:>6.1f} {overhead:>9}")
+    print("overhead: actors (encode + other) / (env + policy + encode + other), waiting for the replay left "
+          "out; learner (CPU - update) / CPU. Target: under 10%.")
+    if "time_to_xi" in results:
+        entry = results["time_to_xi"]
+        reached = entry["seconds_to_xi"]
+        outcome = f"{reached:.0f} s" if reached is not None else f"not reached in {entry['seconds_cap']:.0f} s"
+        print(f"time to xi >= {entry['xi_target']:.5f} on {entry['scene']} ({entry['algo']}, "
+              f"{entry['actors']} actors): {outcome}")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--actors", type=int, nargs="+", default=[2])
     parser.add_argument("--env-steps", type=int, default=6000)
     parser.add_argument("--scene", default="city-earthquake")
+    parser.add_argument("--algo", default="drl-disastervc")
+    parser.add_argument("--xi-target", type=float, default=None, help="also time a run on --xi-scene to this xi")
+    parser.add_argument("--xi-scene", default="tiny")
+    parser.add_argument("--xi-seconds", type=float, default=300.0)
     parser.add_argument("--output", type=Path, default=RESULTS_PATH)
     args = parser.parse_args()
-    results = []
-    for actors in args.actors:
-        with tempfile.TemporaryDirectory() as folder:
-            run_dir = Path(folder) / "run"
-            summary = run_cluster(actors, args.env_steps, args.scene, run_dir)
-            processes = {name: process_figures(run_dir, name) for name in summary["processes"]}
-        learner = processes["learner"]
-        results.append({"actors": actors, "wall_s": summary["wall_s"], "env_steps_sent": summary["env_steps"],
-                        "consumed_env_steps_per_s": learner["transitions"] / summary["wall_s"],
-                        "updates": summary["updates"], "processes": processes})
-    args.output.write_text(json.dumps({"scene": args.scene, "runs": results}, indent=1) + "\n")
-    print(f"scene {args.scene}; the wall time includes process start-up (torch import) and shutdown")
-    print(f"{'actors':>6} {'consumed env steps/s':>21} {'updates':>8} | {'process':<8} {'RSS MB':>7} "
-          f"{'CPU s':>6} {'overhead':>9}")
-    for run in results:
-        for index, (name, figures) in enumerate(run["processes"].items()):
-            head = (f"{run['actors']:>6} {run['consumed_env_steps_per_s']:>21,.0f} {run['updates']:>8}" if index == 0
-                    else " " * 37)
-            overhead = f"{figures['overhead_share']:.1%}" if "overhead_share" in figures else "-"
-            print(f"{head} | {name:<8} {figures['rss_bytes'] / 2**20:>7,.0f} {figures['cpu_s']:>6.1f} {overhead:>9}")
-    print("overhead: actors (encode + other) / (env + policy + encode + other), waiting for the replay left "
-          "out; "
-          "learner (CPU - update) / CPU. "
-          "Target: under 10%.")
+    results: dict[str, Any] = {"scene": args.scene, "algo": args.algo,
+                               "runs": [throughput_run(args.algo, n, args.env_steps, args.scene) for n in args.actors]}
+    if args.xi_target is not None:
+        results["time_to_xi"] = time_to_xi(args.algo, 2, args.xi_scene, args.xi_target, args.xi_seconds)
+    args.output.write_text(json.dumps(results, indent=1) + "\n")
+    print_report(results)
     return 0
 
 

@@ -1,29 +1,220 @@
-"""`make bench`: every benchmark script in turn, each in its own process (so one's threads and imports
-do not skew the next), with their printed tables."""
+"""`make bench`: every benchmark in turn, each in its own process (so one's threads and imports do not
+skew the next), then bench/results.json and bench/RESULTS.md: each figure beside its reference
+measured in the same run, and its target.
+
+RLlib runs in its own environment (bench/.venv-rllib, made by ``make bench-rllib-env``); without it
+the RLlib rows say so and the rest still runs. ``--quick`` shortens everything to a smoke check whose
+numbers mean nothing.
+"""
 
 from __future__ import annotations
 
+import argparse
+import json
+import os
+import platform
 import subprocess
 import sys
 import time
+from datetime import UTC, datetime
 from pathlib import Path
+from typing import Any
 
 HERE = Path(__file__).parent
-SCRIPTS = ("bench_sim.py", "bench_transport.py", "bench_learner.py", "bench_cluster.py")
+RLLIB_PYTHON = HERE / ".venv-rllib" / "bin" / "python"
+XI_TARGET = 0.003
+"""Fixed xi of the time-to-xi race on the tiny scene: about 2.3x the uniform random policy's 0.0013."""
+
+
+def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
+    """(script, arguments, interpreter) of each benchmark, in order."""
+    py = Path(sys.executable)
+    xi_seconds = "60" if quick else "300"
+    return [
+        ("bench_sim.py", ["--quick"] if quick else [], py),
+        ("bench_transport.py", ["--quick"] if quick else [], py),
+        ("bench_learner.py", ["--seconds", "1" if quick else "5"], py),
+        # scaling: the full model (our main job) with 1, 2 and 4 actors
+        ("bench_cluster.py", ["--actors", "1", "2", "4", "--env-steps", "1500" if quick else "6000",
+                              "--output", str(HERE / "results_cluster.json")], py),
+        # the same algorithm as APPO (IMPACT: no MHRA, no PC), 2 actors, and the race to a fixed xi
+        ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "30000",
+                              "--xi-target", str(XI_TARGET), "--xi-seconds", xi_seconds,
+                              "--output", str(HERE / "results_cluster_impact.json")], py),
+        ("bench_rllib.py", ["--seconds", "20" if quick else "120", "--xi-target", str(XI_TARGET),
+                            "--xi-seconds", xi_seconds], RLLIB_PYTHON),
+    ]
+
+
+def load(name: str) -> dict[str, Any] | None:
+    path = HERE / name
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _row(section: str, figure: str, ours: float | None, reference: float | None, reference_name: str,
+         target: str, ok: bool | None, unit: str = "") -> dict[str, Any]:
+    ratio = ours / reference if ours is not None and reference else None
+    return {"section": section, "figure": figure, "ours": ours, "reference": reference,
+            "reference_name": reference_name, "ratio": ratio, "target": target,
+            "verdict": "n/a" if ok is None else ("ok" if ok else "MISS"), "unit": unit}
+
+
+def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
+    """The table: one row per figure, each with the reference it is compared with."""
+    rows: list[dict[str, Any]] = []
+    sim = results.get("sim")
+    if sim:
+        single, copy1 = sim["single_env_steps_per_s"], sim["obs_copy_per_s"]["1"]
+        rows.append(_row("1 simulator", "one env, steps/s", single, copy1, "writing one observation array",
+                         ">= 10,000", single >= sim["targets"]["single_env_steps_per_s"]))
+        best_n = max(sim["batched_env_steps_per_s"], key=lambda n: sim["batched_env_steps_per_s"][n])
+        batched = sim["batched_env_steps_per_s"][best_n]
+        rows.append(_row("1 simulator", f"batched N={best_n}, env steps/s", batched, sim["obs_copy_per_s"][best_n],
+                         f"writing {best_n} observation arrays (per array)", ">= 30,000",
+                         batched >= sim["targets"]["batched_env_steps_per_s"]))
+    transport = results.get("transport")
+    if transport:
+        for entry in transport["throughput"]:
+            rows.append(_row("2 transport", f"trajectory batches ({entry['message']}, {entry['message_mb']:.1f} MB), "
+                             "MB/s", entry["protocol_mb_per_s"], entry["bare_mb_per_s"],
+                             "bare pyzmq PUSH/PULL, same bytes", ">= 0.8 x bare",
+                             entry["ratio"] >= transport["target_ratio"]))
+            rows.append(_row("2 transport", f"trajectory batches ({entry['message']}), batches/s",
+                             entry["protocol_messages_per_s"], entry["bare_messages_per_s"], "bare pyzmq", "-", None))
+        lat = transport["weight_broadcast"]
+        rows.append(_row("2 transport", f"weight broadcast ({lat['message_mb']:.1f} MB) to every actor, p50 ms",
+                         lat["p50_ms"], None, "-", "-", None))
+        rows.append(_row("2 transport", "weight broadcast, p99 ms", lat["p99_ms"], None, "-", "-", None))
+    learner = results.get("learner")
+    if learner:
+        for model in learner["models"]:
+            rate = model["learner_transitions_per_s"]["median"]
+            full = model["model"].startswith("full")
+            rows.append(_row("3 learner", f"{model['model']}: transitions/s", rate, None, "-",
+                             ">= 1,000" if full else "-", rate >= 1000 if full else None))
+            rows.append(_row("3 learner", f"{model['model']}: FLOP/s", model["achieved_flop_per_s"],
+                             learner["matmul_flop_per_s"], "float32 matmul, same threads", "-", None))
+            act = model["actor_obs_per_s"]["median"]
+            rows.append(_row("3 learner", f"{model['model']}: actor inference, obs/s (batches of 16)", act, None, "-",
+                             ">= 1,000" if full else "-", act >= 1000 if full else None))
+    impact, rllib = results.get("cluster_impact"), results.get("rllib")
+    if impact:
+        ours = impact["runs"][0]["sampled_env_steps_per_s"]
+        theirs = rllib["throughput"]["sampled_env_steps_per_s"] if rllib else None
+        rows.append(_row("4 end to end", "IMPACT, 2 actors, city-earthquake: env steps/s sampled and learned from",
+                         ours, theirs, "RLlib APPO, same env, network and batches", ">= 2 x RLlib",
+                         ours >= 2 * theirs if theirs else None))
+        ours_t = impact["runs"][0]["trained_env_steps_per_s"]
+        theirs_t = rllib["throughput"]["trained_env_steps_per_s"] if rllib else None
+        rows.append(_row("4 end to end", "IMPACT: learner transitions/s (every replayed use)", ours_t, theirs_t,
+                         "RLlib APPO", "-", None))
+        ours_xi, ours_cap = _time_to_xi(impact)
+        theirs_xi, theirs_cap = _time_to_xi(rllib)
+        ok = _no_slower(ours_xi, theirs_xi) if ours_cap is not None and theirs_cap is not None else None
+        row = _row("4 end to end", f"time to xi >= {XI_TARGET} on tiny, s (lower is better)", ours_xi, theirs_xi,
+                   "RLlib APPO", "<= RLlib", ok)
+        for side, value, cap in (("ours", ours_xi, ours_cap), ("reference", theirs_xi, theirs_cap)):
+            if value is None and cap is not None:
+                row[f"{side}_text"] = f"not reached in {cap:.0f}"
+        rows.append(row)
+    cluster = results.get("cluster")
+    if cluster:
+        for run in cluster["runs"]:
+            rows.append(_row("5 scaling", f"full model, {run['actors']} actor(s): env steps/s sampled (steady)",
+                             run["sampled_env_steps_per_s"], None, "-", "-", None))
+            rows.append(_row("5 scaling", f"full model, {run['actors']} actor(s): RSS of all processes, MB",
+                             run["rss_total_bytes"] / 2**20, None, "-", "-", None))
+            for name, figures in run["processes"].items():
+                if "overhead_share" in figures:
+                    rows.append(_row("5 scaling", f"{run['actors']} actor(s): {name} framework overhead",
+                                     figures["overhead_share"], None, "-", "< 10%",
+                                     figures["overhead_share"] < 0.10, unit="share"))
+    return rows
+
+
+def _time_to_xi(results: dict[str, Any] | None) -> tuple[float | None, float | None]:
+    """(seconds to the xi target or None if not reached, the time cap or None if not run)."""
+    entry = (results or {}).get("time_to_xi")
+    if not entry:
+        return None, None
+    return entry["seconds_to_xi"], entry["seconds_cap"]
+
+
+def _no_slower(ours: float | None, theirs: float | None) -> bool | None:
+    """Ours reached the xi no later than theirs (None: neither reached it, nothing to compare)."""
+    if ours is None or theirs is None:
+        return None if ours is None and theirs is None else ours is not None
+    return ours <= theirs
+
+
+def _fmt(value: float | None, unit: str) -> str:
+    if value is None:
+        return "-"
+    if unit == "share":
+        return f"{value:.1%}"
+    if abs(value) >= 1e9:
+        return f"{value / 1e9:,.1f} G"
+    return f"{value:,.0f}" if abs(value) >= 100 else f"{value:,.2f}"
+
+
+def markdown(results: dict[str, Any], rows: list[dict[str, Any]]) -> str:
+    machine = results["machine"]
+    lines = [f"# `make bench` on {machine['cpus']} cores, {machine['platform']} ({results['finished_utc']})", "",
+             "Every reference was measured in the same run, on the same machine. Generated by `bench/run_all.py`;",
+             "the figures behind each row are in `bench/results.json`.", "",
+             "| section | figure | ours | reference | reference is | ours / ref | target | verdict |",
+             "|---|---|---:|---:|---|---:|---|---|"]
+    for row in rows:
+        ratio = "-" if row["ratio"] is None else f"{row['ratio']:.2f}"
+        ours = row.get("ours_text") or _fmt(row["ours"], row["unit"])
+        reference = row.get("reference_text") or _fmt(row["reference"], row["unit"])
+        lines.append(f"| {row['section']} | {row['figure']} | {ours} | {reference} | {row['reference_name']} | "
+                     f"{ratio} | {row['target']} | {row['verdict']} |")
+    missing = [name for name, value in results["parts"].items() if value != 0]
+    if missing:
+        codes = ", ".join(f"{name} ({results['parts'][name]})" for name in missing)
+        lines += ["", f"Not measured this run (exit code; -1: its environment is missing): {codes}"]
+    return "\n".join(lines) + "\n"
 
 
 def main() -> int:
-    failed = []
-    for script in SCRIPTS:
-        print(f"\n=== {script} ===", flush=True)
-        started = time.perf_counter()
-        code = subprocess.call([sys.executable, str(HERE / script), *sys.argv[1:]])
-        print(f"--- {script}: exit {code}, {time.perf_counter() - started:.0f} s", flush=True)
-        if code != 0:
-            failed.append(script)
-    if failed:
-        print(f"failed: {', '.join(failed)}", file=sys.stderr)
-    return 1 if failed else 0
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="a smoke run of every benchmark (meaningless numbers)")
+    args = parser.parse_args()
+    parts: dict[str, int] = {}
+    started = time.perf_counter()
+    for stale in HERE.glob("results_*.json"):  # a part that fails must not report an older run's figures
+        stale.unlink()
+    plan = steps(args.quick)
+    for index, (script, script_args, python) in enumerate(plan, 1):
+        label = f"{script} {' '.join(script_args)}".strip()
+        print(f"\n=== [{index}/{len(plan)}] {label} ({time.perf_counter() - started:.0f} s so far) ===", flush=True)
+        if not python.exists():
+            print(f"skipped: {python} does not exist (make bench-rllib-env)", flush=True)
+            parts[script] = -1
+            continue
+        t0 = time.perf_counter()
+        code = subprocess.call([str(python), str(HERE / script), *script_args])
+        print(f"--- {script}: exit {code}, {time.perf_counter() - t0:.0f} s", flush=True)
+        key = script if script not in parts else f"{script} {script_args[-1]}"
+        parts[key] = code
+    results: dict[str, Any] = {
+        "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), "quick": args.quick,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                    "load_average_1min_at_end": os.getloadavg()[0]},
+        "parts": parts, "wall_s": round(time.perf_counter() - started, 1),
+        "sim": load("results_sim.json"), "transport": load("results_transport.json"),
+        "learner": load("results_learner.json"), "cluster": load("results_cluster.json"),
+        "cluster_impact": load("results_cluster_impact.json"), "rllib": load("results_rllib.json"),
+    }
+    rows = summary_rows(results)
+    results["summary"] = rows
+    (HERE / "results.json").write_text(json.dumps(results, indent=1) + "\n")
+    table = markdown(results, rows)
+    (HERE / "RESULTS.md").write_text(table)
+    print("\n" + table)
+    print(f"wrote {HERE / 'results.json'} and {HERE / 'RESULTS.md'}")
+    return 0 if all(code == 0 for code in parts.values()) else 1
 
 
 if __name__ == "__main__":
