@@ -33,7 +33,7 @@ def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
     return [
         ("bench_sim.py", ["--quick"] if quick else [], py),
         ("bench_transport.py", ["--quick"] if quick else [], py),
-        ("bench_learner.py", ["--seconds", "1" if quick else "5"], py),
+        ("bench_learner.py", ["--seconds", "1" if quick else "5", "--profile"], py),
         # scaling: the full model (our main job) with 1, 2 and 4 actors
         ("bench_cluster.py", ["--actors", "1", "2", "4", "--env-steps", "1500" if quick else "6000",
                               "--output", str(HERE / "results_cluster.json")], py),
@@ -41,6 +41,7 @@ def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
         ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "30000",
                               "--xi-target", str(XI_TARGET), "--xi-seconds", xi_seconds,
                               "--output", str(HERE / "results_cluster_impact.json")], py),
+        ("profile_cluster.py", ["--seconds", "5" if quick else "20", "--warmup", "10" if quick else "20"], py),
         ("bench_rllib.py", ["--seconds", "20" if quick else "120", "--xi-target", str(XI_TARGET),
                             "--xi-seconds", xi_seconds], RLLIB_PYTHON),
     ]
