@@ -5,7 +5,12 @@
    validation in decode, NaN checks included) against a bare pyzmq send_multipart /
    recv_multipart of the same bytes. Two sizes: 10 sequences of city-earthquake (obs
    (16, 10, 2, 10, 50, 50) float32, 32 MB) and 1 sequence (3.2 MB). Target: protocol >= 0.8 x bare.
-2. Latency of a ~2 MB weights message PUB -> 2 SUB processes, from publish to decoded (p50, p99).
+2. The same batches actor -> replay -> learner: a protocol sender PUSHes to a real replay process
+   (``python -m disastervc.services.replay``, b_K = 1 so each batch is served once) and a learner-like
+   DEALER asks for them with the learner's credit of 2 and decodes every reply, against a bare pyzmq
+   chain of the same shape (PUSH -> a PULL/PUSH forwarding process -> PULL) moving the same bytes.
+3. Latency of the full model's weights (MHRA and PC, as the learner publishes them) PUB -> 2 SUB
+   processes (one per actor of the main job), from publish to decoded (p50, p99).
 
 Run: ``.venv/bin/python bench/bench_transport.py [--quick]``; writes bench/results_transport.json.
 """
@@ -17,7 +22,10 @@ import json
 import multiprocessing as mp
 import os
 import platform
+import socket
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -25,8 +33,10 @@ from typing import Any
 import numpy as np
 import zmq
 
+from disastervc.common.algos.config import make_algo_config
+from disastervc.common.models.network import build_model
 from disastervc.common.wire.protocol import decode, encode
-from disastervc.common.wire.schemas import trajectory_schema, weights_schema
+from disastervc.common.wire.schemas import batch_schema, trajectory_schema, weights_schema
 from disastervc.common.wire.sockets import SocketConfig, bound_endpoint, make_socket, recv_message, send_message
 
 OBS_SHAPE = (2, 10, 50, 50)  # city-earthquake: (channel, z, x, y) of 20 m cubes
@@ -48,11 +58,9 @@ def trajectory_arrays(n_sequences: int) -> dict[str, np.ndarray]:
 
 
 def weight_arrays() -> dict[str, np.ndarray]:
-    """About 2 MB of float32 tensors with shapes like a small 3D-conv actor-critic."""
-    rng = np.random.default_rng(0)
-    shapes = {"conv1.weight": (32, 2, 3, 3, 3), "conv2.weight": (64, 32, 3, 3, 3), "fc.weight": (256, 1600),
-              "fc.bias": (256,), "policy.weight": (18, 256), "value.weight": (1, 256)}
-    return {name: rng.standard_normal(shape).astype(np.float32) for name, shape in shapes.items()}
+    """The full model's state (MHRA and PC, the default config) as the learner publishes it."""
+    model = build_model(OBS_SHAPE, N_ACTION_DIMS // 3, (5, 8, 5), make_algo_config("drl-disastervc"))
+    return {name: tensor.detach().numpy().copy() for name, tensor in model.state_dict().items()}
 
 
 # --- throughput -----------------------------------------------------------------------------------
@@ -125,6 +133,95 @@ def measure_throughput(mode: str, n_sequences: int, n_messages: int) -> dict[str
             "message_mb": total_bytes / n_messages / 1e6}
 
 
+# --- actor -> replay -> learner ----------------------------------------------------------------------
+
+def _free_port() -> int:
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def _bare_relay(inbound: str, outbound: str) -> None:
+    """The bare chain's middle: PULL -> PUSH, frames forwarded as they came (no copy, no decode)."""
+    ctx = zmq.Context()
+    pull, push = _bare_socket(ctx, zmq.PULL), _bare_socket(ctx, zmq.PUSH)
+    pull.bind(inbound)
+    push.bind(outbound)
+    while True:
+        frames = pull.recv_multipart(copy=False)
+        if len(frames) == 1 and frames[0].bytes == b"stop":
+            break
+        push.send_multipart(frames, copy=False)
+    pull.close(linger=0)
+    push.close(linger=-1)
+    ctx.term()
+
+
+def _chain_learner(mode: str, endpoint: str, n_messages: int) -> tuple[float, int]:
+    """Receive n_messages + 1 batches (the first is the warm-up): (seconds, bytes) after the first."""
+    ctx = zmq.Context()
+    if mode == "protocol":
+        sock = make_socket(ctx, zmq.DEALER, CONFIG, connect=endpoint)
+        schema = batch_schema(OBS_SHAPE, N_ACTION_DIMS)
+
+        def ask(seq: int) -> None:
+            send_message(sock, encode("batch_request", {}, {"batch_size": 150}, seq, "bench-learner"), zmq.NOBLOCK)
+        for seq in range(2):  # the learner's batch_prefetch
+            ask(seq)
+    else:
+        sock = _bare_socket(ctx, zmq.PULL)
+        sock.connect(endpoint)
+    start, total_bytes = time.perf_counter(), 0
+    for index in range(n_messages + 1):
+        if mode == "protocol":
+            frames = recv_message(sock, timeout_ms=60_000, copy=False)
+            assert frames is not None, "the replay stopped serving"
+            ask(index + 2)
+            decode(frames, schema)
+        else:
+            frames = sock.recv_multipart(copy=False)
+        if index == 0:
+            start = time.perf_counter()
+        else:
+            total_bytes += sum(len(frame) for frame in frames)
+    elapsed = time.perf_counter() - start
+    sock.close(linger=0)
+    ctx.term()
+    return elapsed, total_bytes
+
+
+def measure_via_replay(mode: str, n_sequences: int, n_messages: int) -> dict[str, float]:
+    inbound, outbound = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+    spawn = mp.get_context("spawn")
+    if mode == "protocol":
+        middle: Any = subprocess.Popen(
+            [sys.executable, "-m", "disastervc.services.replay", "--algo", "impact", "--scene", "city-earthquake",
+             "--trajectories", inbound, "--batches", outbound, "--bm", "8", "--bk", "1", "--metrics-port", "0"],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    else:
+        middle = spawn.Process(target=_bare_relay, args=(inbound, outbound))
+        middle.start()
+    sender = spawn.Process(target=_sender, args=(mode, n_sequences, n_messages, inbound))
+    sender.start()
+    try:
+        elapsed_s, total_bytes = _chain_learner(mode, outbound, n_messages)
+    finally:
+        sender.join(timeout=60)
+        if mode == "protocol":
+            middle.terminate()
+            middle.wait(timeout=60)
+        else:
+            ctx = zmq.Context()
+            stop = _bare_socket(ctx, zmq.PUSH)
+            stop.connect(inbound)
+            stop.send(b"stop")
+            stop.close(linger=-1)
+            ctx.term()
+            middle.join(timeout=60)
+    return {"messages_per_s": n_messages / elapsed_s, "mb_per_s": total_bytes / elapsed_s / 1e6,
+            "message_mb": total_bytes / n_messages / 1e6}
+
+
 # --- weight broadcast latency ---------------------------------------------------------------------
 
 def _subscriber(endpoint: str, ready: Any, results: Any) -> None:
@@ -189,25 +286,33 @@ def measure_broadcast_latency(n_subscribers: int, n_versions: int, interval_s: f
 
 # --- report ---------------------------------------------------------------------------------------
 
+def _summary_row(label: str, runs: dict[str, list[dict[str, float]]], n_messages: int, repeats: int
+                 ) -> dict[str, Any]:
+    """Medians of the repeats per mode, their ratio, and the ratio of the best runs."""
+    row: dict[str, Any] = {"message": label, "n_messages": n_messages, "repeats": repeats}
+    for mode, measured in runs.items():
+        row[f"{mode}_mb_per_s"] = statistics.median(r["mb_per_s"] for r in measured)
+        row[f"{mode}_messages_per_s"] = statistics.median(r["messages_per_s"] for r in measured)
+        row[f"{mode}_runs_mb_per_s"] = [r["mb_per_s"] for r in measured]
+        row["message_mb"] = measured[0]["message_mb"]
+    row["ratio"] = row["protocol_mb_per_s"] / row["bare_mb_per_s"]
+    # on a shared machine the best run is the one least disturbed by other processes
+    row["ratio_of_best"] = max(row["protocol_runs_mb_per_s"]) / max(row["bare_runs_mb_per_s"])
+    return row
+
+
 def run(quick: bool) -> dict[str, Any]:
     repeats = 1 if quick else 5
     throughput = []
-    for label, n_sequences, n_messages in (("10 sequences", 10, 10 if quick else 40),
-                                           ("1 sequence", 1, 40 if quick else 200)):
+    cases = (("10 sequences", measure_throughput, 10, 10 if quick else 40),
+             ("1 sequence", measure_throughput, 1, 40 if quick else 200),
+             ("10 sequences via the replay", measure_via_replay, 10, 10 if quick else 40))
+    for label, measure, n_sequences, n_messages in cases:
         runs: dict[str, list[dict[str, float]]] = {"protocol": [], "bare": []}
         for _ in range(repeats):  # alternate, so drift on a shared machine hits both alike
             for mode in ("bare", "protocol"):
-                runs[mode].append(measure_throughput(mode, n_sequences, n_messages))
-        row: dict[str, Any] = {"message": label, "n_messages": n_messages, "repeats": repeats}
-        for mode, measured in runs.items():
-            row[f"{mode}_mb_per_s"] = statistics.median(r["mb_per_s"] for r in measured)
-            row[f"{mode}_messages_per_s"] = statistics.median(r["messages_per_s"] for r in measured)
-            row[f"{mode}_runs_mb_per_s"] = [r["mb_per_s"] for r in measured]
-            row["message_mb"] = measured[0]["message_mb"]
-        row["ratio"] = row["protocol_mb_per_s"] / row["bare_mb_per_s"]
-        # on a shared machine the best run is the one least disturbed by other processes
-        row["ratio_of_best"] = max(row["protocol_runs_mb_per_s"]) / max(row["bare_runs_mb_per_s"])
-        throughput.append(row)
+                runs[mode].append(measure(mode, n_sequences, n_messages))
+        throughput.append(_summary_row(label, runs, n_messages, repeats))
     latency = measure_broadcast_latency(n_subscribers=2, n_versions=30 if quick else 200, interval_s=0.02)
     return {"host": {"platform": platform.platform(), "cpus": mp.cpu_count(), "python": platform.python_version(),
                      "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(),
@@ -216,12 +321,13 @@ def run(quick: bool) -> dict[str, Any]:
 
 
 def print_report(results: dict[str, Any]) -> None:
-    print(f"PUSH->PULL over tcp loopback, 2 processes ({results['host']['cpus']} CPUs), median of repeats")
-    print(f"{'message':<14}{'MB':>7}{'bare msg/s':>12}{'bare MB/s':>11}{'proto msg/s':>13}{'proto MB/s':>12}"
+    print(f"PUSH->PULL over tcp loopback between processes ({results['host']['cpus']} CPUs), median of repeats; "
+          "'via the replay': sender -> replay process -> learner-like DEALER, against a bare 2-hop chain")
+    print(f"{'message':<30}{'MB':>7}{'bare msg/s':>12}{'bare MB/s':>11}{'proto msg/s':>13}{'proto MB/s':>12}"
           f"{'ratio':>8}{'best':>7}{'target':>8}")
     for row in results["throughput"]:
         verdict = "ok" if row["ratio"] >= TARGET_RATIO else "MISS"
-        print(f"{row['message']:<14}{row['message_mb']:>7.1f}{row['bare_messages_per_s']:>12.1f}"
+        print(f"{row['message']:<30}{row['message_mb']:>7.1f}{row['bare_messages_per_s']:>12.1f}"
               f"{row['bare_mb_per_s']:>11.0f}{row['protocol_messages_per_s']:>13.1f}{row['protocol_mb_per_s']:>12.0f}"
               f"{row['ratio']:>8.2f}{row['ratio_of_best']:>7.2f}{TARGET_RATIO:>6.1f} {verdict}")
     lat = results["weight_broadcast"]
