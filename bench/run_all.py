@@ -148,6 +148,21 @@ def _no_slower(ours: float | None, theirs: float | None) -> bool | None:
     return ours <= theirs
 
 
+def write_sim_profiles(sim: dict[str, Any] | None) -> None:
+    """bench_sim's cProfile tops (own time per function) as text under bench/profiles/."""
+    if not sim:
+        return
+    folder = HERE / "profiles"
+    folder.mkdir(exist_ok=True)
+    for key, title in (("profile_single", "one DisasterSimEnv"), ("profile_batched", "BatchedDisasterSim")):
+        lines = [f"# {title}, scene {sim['scene']['name']}: cProfile, functions by own time", "",
+                 f"{'own':>6} {'own s':>8} {'cum s':>8} {'calls':>8}  function"]
+        for row in sim.get(key, []):
+            lines.append(f"{row['own_share']:>6.1%} {row['own_s']:>8.4f} {row['cumulative_s']:>8.4f} "
+                         f"{row['calls']:>8}  {row['function']}")
+        (folder / f"sim_{key.removeprefix('profile_')}.txt").write_text("\n".join(lines) + "\n")
+
+
 def _fmt(value: float | None, unit: str) -> str:
     if value is None:
         return "-"
@@ -208,6 +223,7 @@ def main() -> int:
         "learner": load("results_learner.json"), "cluster": load("results_cluster.json"),
         "cluster_impact": load("results_cluster_impact.json"), "rllib": load("results_rllib.json"),
     }
+    write_sim_profiles(results["sim"])
     rows = summary_rows(results)
     results["summary"] = rows
     (HERE / "results.json").write_text(json.dumps(results, indent=1) + "\n")
