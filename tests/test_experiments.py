@@ -161,6 +161,12 @@ def test_cli_unwritable_out_is_a_clean_error(tmp_path):
     assert result.exit_code == 2 and "cannot write to" in result.output and "Traceback" not in result.output
 
 
+def test_cli_report_only_without_results_is_a_clean_error(tmp_path):
+    result = CliRunner().invoke(main, ["main", "--report-only", "--out", str(tmp_path / "empty")])
+    assert result.exit_code == 2 and "run the experiment first" in result.output
+    assert "Traceback" not in result.output
+
+
 # ---------------------------------------------------------------- end to end
 
 
@@ -219,6 +225,11 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     # the whole report is a function of results.json: nothing in it comes from elsewhere
     assert render_report(load_results(out / "results.json"), [out / p for p in plots], out) == report
     assert "metrics.png" in plots and any(p.startswith("curves") for p in plots)
+    # --report-only renders the same report again from results.json, training nothing
+    (out / "report.md").unlink()
+    again = CliRunner().invoke(main, [experiment, "--report-only", "--out", str(out)])
+    assert again.exit_code == 0, again.output
+    assert (out / "report.md").read_text() == report
     for plot in plots:
         path = out / plot
         width, height = _png_size(path)

@@ -33,6 +33,10 @@ OTHER_COLOURS = ("tab:blue", "tab:green", "tab:orange", "tab:purple", "tab:brown
 """For labels that are not an algorithm (ablation variants, H/b_K); no red, which is ours."""
 
 
+LOG_SPREAD = 30.0
+"""A bar chart's xi axis turns logarithmic when its largest value is this many times its smallest."""
+
+
 def _colour(label: str, index: int) -> str:
     return COLOURS.get(label, OTHER_COLOURS[index % len(OTHER_COLOURS)])
 
@@ -111,6 +115,11 @@ def bars_plot(result: ExperimentResult, path: Path) -> Path:
             if paper is not None:
                 ax.hlines(paper[metric], i - 0.4, i + 0.4, colors="black", linewidth=2.5)
         ax.set_xticks(x, labels, rotation=20, ha="right", fontsize=9)
+        shown = [v for v in means if v > 0] + [p[metric] for run in result.runs
+                                               if (p := _paper_row(result, run)) is not None]
+        if metric == "xi" and shown and max(shown) > LOG_SPREAD * min(shown):
+            ax.set_yscale("log")  # xi spans orders of magnitude: on a linear axis the small bars vanish
+            name += " (log scale)"
         ax.set_ylabel(name)
         ax.grid(axis="y", alpha=0.3)
     return _save(figure, path)

@@ -279,3 +279,16 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     plots = write_plots(result, out)
     write_report(result, out / "report.md", plots)
     return result
+
+
+def rewrite_report(out: Path) -> ExperimentResult:
+    """Render ``out/report.md`` and the plots again from ``out/results.json`` (nothing is trained)."""
+    from disastervc.common.experiments.plots import write_plots
+    from disastervc.common.experiments.report import write_report
+
+    path = out / "results.json"
+    if not path.exists():
+        raise FileNotFoundError(f"no {path}: run the experiment first")
+    result = load_results(path)
+    write_report(result, out / "report.md", write_plots(result, out))
+    return result

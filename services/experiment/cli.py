@@ -21,7 +21,7 @@ import click
 import torch
 
 from disastervc.common.experiments.presets import EXPERIMENTS, PRESETS, Preset, get_preset
-from disastervc.common.experiments.runner import run_experiment
+from disastervc.common.experiments.runner import rewrite_report, run_experiment
 
 
 def _check_device(device: str) -> str:
@@ -78,11 +78,23 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
               help="Override the preset's evaluation episodes per run.")
 @click.option("--train-progress/--no-train-progress", default=None,
               help="Draw each trainer's own progress bar (default: the preset's choice).")
+@click.option("--report-only", is_flag=True,
+              help="Train nothing: render report.md and the plots again from OUT/results.json.")
 def main(experiment: str, preset_name: str, out: Path | None, device: str, seed: int, jobs: int,
-         env_steps: int | None, eval_episodes: int | None, train_progress: bool | None) -> None:
+         env_steps: int | None, eval_episodes: int | None, train_progress: bool | None, report_only: bool) -> None:
     """Run EXPERIMENT (main, ablation, heads-bk, pois, uvs or snr) and write its report."""
     device = _check_device(device)
     out = _check_writable(out if out is not None else Path("experiments") / f"{experiment}-{preset_name}")
+    if report_only:
+        try:
+            result = rewrite_report(out)
+        except (FileNotFoundError, ValueError, KeyError) as exc:
+            raise click.UsageError(f"cannot read {out / 'results.json'}: {exc}") from None
+        if result.experiment != experiment:
+            raise click.UsageError(f"{out / 'results.json'} holds the {result.experiment!r} experiment, "
+                                   f"not {experiment!r}")
+        click.echo(f"wrote {out / 'report.md'} and the plots from {out / 'results.json'}")
+        return
     try:
         preset = _resolve_preset(preset_name, env_steps, eval_episodes)
     except ValueError as exc:
