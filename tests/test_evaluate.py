@@ -202,5 +202,6 @@ def test_format_number_keeps_tiny_values_visible():
     assert format_number(1.23456) == "1.2346"
     assert format_number(0.0) == "0.0000"
     assert format_number(0.00002345) == "2.35e-05"
+    assert format_number(0.00088, digits=3) == "8.8e-04" and format_number(0.0123, digits=3) == "0.012"
     assert format_number(2360.84, digits=1) == "2360.8"
     assert format_number(float("nan")) == "nan"

@@ -38,11 +38,12 @@ def markdown_table(headers: Sequence[str], rows: Sequence[Sequence[str]],
 
 
 def format_number(value: float, digits: int = 4) -> str:
-    """Fixed point, except values too small to show in ``digits`` decimals, which get an exponent
-    (xi of a poor policy is often below 1e-4 and must not read as 0)."""
+    """Fixed point, except values that would show fewer than two significant digits in ``digits``
+    decimals, which get an exponent (xi of a poor policy is often 1e-4 to 1e-3 and must neither read
+    as 0 nor lose the digit that tells two runs apart)."""
     if not math.isfinite(value):
         return str(value)
-    if value != 0.0 and abs(value) < 0.5 * 10.0 ** -digits:
+    if value != 0.0 and abs(value) < 10.0 ** (1 - digits):
         return f"{value:.{max(digits - 2, 1)}e}"
     return f"{value:.{digits}f}"
 
