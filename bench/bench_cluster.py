@@ -40,14 +40,21 @@ def read_timeline(run_dir: Path) -> list[dict[str, Any]]:
 
 
 def steady_rates(timeline: list[dict[str, Any]]) -> dict[str, float]:
-    """Env steps/s sampled and learner transitions/s from the first update to the last scrape (process
-    start-up and the first batch left out, as on RLlib's side)."""
-    started = next((line for line in timeline if line["updates"] > 0), None)
-    if started is None or timeline[-1]["wall_s"] <= started["wall_s"]:
-        return {"sampled_env_steps_per_s": 0.0, "trained_env_steps_per_s": 0.0}
-    span = timeline[-1]["wall_s"] - started["wall_s"]
-    return {"sampled_env_steps_per_s": (timeline[-1]["env_steps"] - started["env_steps"]) / span,
-            "trained_env_steps_per_s": (timeline[-1]["transitions"] - started["transitions"]) / span}
+    """Env steps/s sampled and learner transitions/s over the second half of the time from the first
+    update to the last scrape: start-up, and the burst while the actors fill the replay and the socket
+    queues, left out. Once the queues are full the actors only send as fast as the learner takes, so the
+    sampled rate is then the rate at which new env steps are learned from."""
+    first = next((line for line in timeline if line["updates"] > 0), None)
+    if first is None or timeline[-1]["wall_s"] <= first["wall_s"]:
+        return {"sampled_env_steps_per_s": 0.0, "trained_env_steps_per_s": 0.0, "steady_window_s": 0.0}
+    middle = (first["wall_s"] + timeline[-1]["wall_s"]) / 2
+    start = next(line for line in timeline if line["wall_s"] >= middle)
+    span = timeline[-1]["wall_s"] - start["wall_s"]
+    if span <= 0:
+        return {"sampled_env_steps_per_s": 0.0, "trained_env_steps_per_s": 0.0, "steady_window_s": 0.0}
+    return {"sampled_env_steps_per_s": (timeline[-1]["env_steps"] - start["env_steps"]) / span,
+            "trained_env_steps_per_s": (timeline[-1]["transitions"] - start["transitions"]) / span,
+            "steady_window_s": span}
 
 
 def process_figures(run_dir: Path, name: str) -> dict:
@@ -117,9 +124,9 @@ def time_to_xi(algo: str, actors: int, scene: str, xi_target: float, seconds: fl
 
 
 def print_report(results: dict[str, Any]) -> None:
-    print(f"scene {results['scene']}, algo {results['algo']}; consumed = learner transitions / wall (start-up and "
-          f"shutdown included); steady = from the first update on")
-    print(f"{'actors':>6} {'consumed/s':>10} {'steady sampled/s':>16} {'updates':>8} | {'process':<8} {'RSS MB':>7} "
+    print(f"scene {results['scene']}, algo {results['algo']}; learner/s = learner transitions (each replayed use) / "
+          f"wall, start-up included; steady = env steps/s sent in the second half of the run (queues full)")
+    print(f"{'actors':>6} {'learner/s':>10} {'steady sampled/s':>16} {'updates':>8} | {'process':<8} {'RSS MB':>7} "
           f"{'CPU s':>6} {'overhead':>9}")
     for run in results["runs"]:
         for index, (name, figures) in enumerate(run["processes"].items()):

@@ -142,14 +142,16 @@ def counters(result: dict[str, Any]) -> tuple[float, float, float]:
 def train_for(scene: str, seconds: float, env_runners: int, envs_per_runner: int, seed: int,
               xi_target: float | None = None) -> dict[str, Any]:
     """Build APPO, train for ``seconds`` (or until the mean xi of the last XI_WINDOW episodes reaches
-    ``xi_target``), and return the throughput figures (from the first trained batch on, start-up
-    excluded) and the xi curve. Time to xi counts from the end of the build (Ray and the env runners
-    started), as ours counts from the coordinator's start (processes not yet started)."""
+    ``xi_target``), and return the throughput figures and the xi curve. The rates are those of the
+    second half of the time from the first trained batch to the end, as on our side (bench_cluster.py's
+    ``steady_rates``); env steps learned from = sampled - dropped by the learner group. Time to xi
+    counts from the end of the build (Ray and the env runners started), as ours counts from the
+    coordinator's start (processes not yet started)."""
     started = time.perf_counter()
     algo = appo_config(scene, env_runners, envs_per_runner, seed).build_algo()
     built_s = time.perf_counter() - started
     curve: list[list[float]] = []
-    first: tuple[float, float] | None = None
+    history: list[tuple[float, float, float, float]] = []  # (time, sampled, trained, dropped) per iteration
     reached_s = None
     sampled = trained = dropped = 0.0
     t0 = time.perf_counter()
@@ -158,8 +160,8 @@ def train_for(scene: str, seconds: float, env_runners: int, envs_per_runner: int
             result = algo.train()
             now = time.perf_counter() - t0
             sampled, trained, dropped = counters(result)
-            if first is None and trained > 0:
-                first = (now, sampled, trained)
+            if trained > 0:
+                history.append((now, sampled, trained, dropped))
             xi = result.get("env_runners", {}).get("dvc_xi")
             if xi is not None and np.isfinite(xi):
                 curve.append([round(now, 2), sampled, float(xi)])
@@ -169,12 +171,17 @@ def train_for(scene: str, seconds: float, env_runners: int, envs_per_runner: int
     finally:
         algo.stop()
     wall = time.perf_counter() - t0
-    span = wall - first[0] if first else 0.0
+    rates = {"sampled_env_steps_per_s": 0.0, "trained_env_steps_per_s": 0.0, "steady_window_s": 0.0}
+    if len(history) >= 2:
+        middle = (history[0][0] + history[-1][0]) / 2
+        start = next(entry for entry in history if entry[0] >= middle)
+        end = history[-1]
+        span = end[0] - start[0]
+        if span > 0:
+            rates = {"sampled_env_steps_per_s": ((end[1] - start[1]) - (end[3] - start[3])) / span,
+                     "trained_env_steps_per_s": (end[2] - start[2]) / span, "steady_window_s": span}
     return {"build_s": round(built_s, 1), "wall_s": round(wall, 1), "env_steps_sampled": sampled,
-            "env_steps_trained": trained, "env_steps_dropped": dropped,
-            # from the first trained batch to the end: start-up (Ray, actors, the first fragment) left out
-            "sampled_env_steps_per_s": (sampled - first[1]) / span if span > 0 else 0.0,
-            "trained_env_steps_per_s": (trained - first[2]) / span if span > 0 else 0.0,
+            "env_steps_trained": trained, "env_steps_dropped": dropped, **rates,
             "xi_curve": curve, "xi_target": xi_target, "seconds_cap": seconds, "seconds_to_xi": reached_s}
 
 
@@ -214,7 +221,7 @@ def main() -> int:
         ray.shutdown()
     args.output.write_text(json.dumps(results, indent=1) + "\n")
     figures = results["throughput"]
-    print(f"APPO: {figures['sampled_env_steps_per_s']:,.0f} env steps/s sampled, "
+    print(f"APPO: {figures['sampled_env_steps_per_s']:,.0f} env steps/s learned from (steady), "
           f"{figures['trained_env_steps_per_s']:,.0f} trained (every use of a replayed batch), "
           f"{figures['env_steps_sampled']:,.0f} sampled in {figures['wall_s']:.0f} s after a "
           f"{figures['build_s']:.0f} s build")
