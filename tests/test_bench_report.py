@@ -24,7 +24,7 @@ def row(rows, text):
 
 def test_end_to_end_rows_compare_with_rllib_and_say_when_xi_was_not_reached():
     rows = run_all.summary_rows(results(ours_xi_s=80.0, rllib_xi_s=None))
-    steps = row(rows, "env steps/s sampled")
+    steps = row(rows, "env steps/s learned from")
     assert steps["ratio"] == 2.5 and steps["verdict"] == "ok"
     xi = row(rows, "time to xi")
     assert xi["verdict"] == "ok" and xi["reference_text"] == "not reached in 300"
@@ -36,7 +36,7 @@ def test_slower_or_unreached_is_a_miss_and_neither_reached_is_not_a_verdict():
     assert row(run_all.summary_rows(results(120.0, 60.0)), "time to xi")["verdict"] == "MISS"
     assert row(run_all.summary_rows(results(None, 60.0)), "time to xi")["verdict"] == "MISS"
     assert row(run_all.summary_rows(results(None, None)), "time to xi")["verdict"] == "n/a"
-    assert row(run_all.summary_rows(results(1.0, 2.0, ours_steps=300.0)), "sampled")["verdict"] == "MISS"
+    assert row(run_all.summary_rows(results(1.0, 2.0, ours_steps=300.0)), "learned from")["verdict"] == "MISS"
 
 
 def test_a_part_that_did_not_run_is_named():
