@@ -137,6 +137,11 @@ def test_sampling_follows_the_policy_and_greedy_takes_the_mode():
     torch_rng = torch.Generator().manual_seed(3)
     sampled, _ = sample_actions(logits[:100], DIMS, torch_rng)
     assert set(np.unique(sampled[:, 0].numpy())) <= {1, 3}
+    # the log-prob returned with the draw is the joint one of those actions, for several UVs too
+    mixed = torch.randn(64, 3, sum(DIMS))
+    for greedy in (False, True):
+        drawn, drawn_logp = sample_actions(mixed, DIMS, np.random.default_rng(1), greedy=greedy)
+        torch.testing.assert_close(drawn_logp, joint_log_prob(mixed, drawn, DIMS))
 
 
 def test_flat_move_index_is_the_env_move_table_row():

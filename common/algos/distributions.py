@@ -49,20 +49,23 @@ def sample_actions(logits: torch.Tensor, action_dims: Sequence[int],
     the logits' device), so a seeded actor is reproducible. ``greedy`` takes each component's mode.
     """
     n_rows, n_uvs = logits.shape[0], logits.shape[1]
-    picks = []
+    picks, picked_log_probs = [], []
     for log_probs in component_log_probs(logits, action_dims):
         if greedy:
             picks.append(log_probs.argmax(-1))
+            picked_log_probs.append(log_probs.gather(-1, picks[-1].unsqueeze(-1)).squeeze(-1))
             continue
         if isinstance(rng, np.random.Generator):
             uniform = torch.from_numpy(rng.random((n_rows, n_uvs, 1))).to(logits.device, logits.dtype)
         else:
             uniform = torch.rand((n_rows, n_uvs, 1), generator=rng, device=logits.device, dtype=logits.dtype)
         cdf = log_probs.exp().cumsum(-1)
-        index = (cdf < uniform).sum(-1)
-        picks.append(index.clamp(max=log_probs.shape[-1] - 1))  # rounding can leave cdf[-1] < uniform
+        index = (cdf < uniform).sum(-1).clamp(max=log_probs.shape[-1] - 1)  # rounding can leave cdf[-1] < u
+        picks.append(index)
+        picked_log_probs.append(log_probs.gather(-1, index.unsqueeze(-1)).squeeze(-1))
     actions = torch.stack(picks, dim=-1).reshape(n_rows, n_uvs * len(action_dims)).to(torch.int64)
-    return actions, joint_log_prob(logits, actions, action_dims)
+    # the joint log-prob of what was drawn, from the log-softmax already at hand (= joint_log_prob)
+    return actions, torch.stack(picked_log_probs, dim=-1).sum(dim=(-1, -2))
 
 
 def flat_move_index(actions: torch.Tensor, n_uvs: int, action_dims: Sequence[int]) -> torch.Tensor:

@@ -22,7 +22,7 @@ from disastervc.common.algos.config import AlgoConfig
 from disastervc.common.algos.distributions import flat_move_index, joint_log_prob
 from disastervc.common.algos.normalization import ReturnScale
 from disastervc.common.algos.objectives import PolicyTerms, pixel_control_term, policy_terms
-from disastervc.common.models.network import DisasterVCNet, build_model
+from disastervc.common.models.network import DisasterVCNet, ModelOutput, build_model
 
 CHECKPOINT_FORMAT = 1
 
@@ -84,8 +84,11 @@ class Learner:
 
     # -- Algorithm 2, lines 6-15 -------------------------------------------------------------------------
     def update(self, batch: TrajectoryBatch) -> LearnerStats:
-        """One gradient step on ``batch`` (Algorithm 2, lines 6-9), then the target sync every t_tar."""
-        batch.validate(self.obs_shape, self.n_uvs * len(self.action_dims), self.action_dims)
+        """One gradient step on ``batch`` (Algorithm 2, lines 6-9), then the target sync every t_tar.
+
+        ``batch`` is trusted: in-process batches come from a RolloutWorker, and the services run
+        ``TrajectoryBatch.validate`` on what arrives from the wire before it gets here (once, not once
+        per use of a replayed batch)."""
         data = {name: torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
                 for name, array in batch.arrays().items()}
         T, B = batch.unroll_length, batch.n_sequences
@@ -107,7 +110,7 @@ class Learner:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
         self.model.train()
         online = self.model(obs_flat, compute_pc=False)
-        target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online.hidden)
+        target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online)
         logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
         values = online.value.reshape(T + 1, B)
         learner_logp = joint_log_prob(logits, data["actions"], self.action_dims)
@@ -132,16 +135,18 @@ class Learner:
                                 entropy=losses.entropy_bonus(logits, self.action_dims), pixel_control=pc_loss), terms
 
     @torch.no_grad()
-    def _target_outputs(self, obs_flat: torch.Tensor, online_hidden: torch.Tensor
+    def _target_outputs(self, obs_flat: torch.Tensor, online: ModelOutput
                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """pi_tar's logits (N, U, sum dims) and the PC bootstrap max_a Q (N, U, z, x, y) of every
         observation: the target network's, or without one the online network's, detached."""
-        model, hidden = self.model, online_hidden
-        if self.target_model is not None:
+        if self.target_model is None:
+            model, logits, hidden = self.model, online.logits.detach(), online.hidden
+        else:
             model = self.target_model
-            hidden = model(obs_flat, compute_pc=False).hidden
+            target = model(obs_flat, compute_pc=False)
+            logits, hidden = target.logits, target.hidden
         head = model.pixel_control
-        return model.policy(hidden), None if head is None else head.max_q(hidden)
+        return logits, None if head is None else head.max_q(hidden)
 
     def _step(self, total: torch.Tensor) -> float:
         self.optimizer.zero_grad(set_to_none=True)
