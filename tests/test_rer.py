@@ -23,6 +23,17 @@ def test_each_batch_is_served_b_k_times_in_scrolling_order_then_discarded():
     assert (stats.dropped_batches, stats.dropped_transitions) == (0, 0)
 
 
+def test_peek_shows_the_next_sample_without_using_it():
+    replay = RepetitiveReplay(capacity=2, max_uses=1)
+    assert replay.peek() is None
+    replay.add("a", n_transitions=5)
+    replay.add("b", n_transitions=5)
+    assert [replay.peek(), replay.peek()] == ["a", "a"]
+    assert replay.per_item_uses == [0, 0] and replay.stats().served_total == 0
+    assert replay.sample() == "a" and replay.peek() == "b"  # a's one use retired it
+    assert replay.sample() == "b" and replay.peek() is None
+
+
 def test_a_retired_slot_is_refilled_by_the_latest_batch_and_the_indicator_moves_on():
     replay = RepetitiveReplay(capacity=3, max_uses=2)
     for name in "abc":

@@ -112,16 +112,27 @@ class RepetitiveReplay(Generic[Item]):
         self.dropped_transitions += held[victim].n_transitions
         self._slots[victim] = new
 
+    def _next_slot(self) -> int | None:
+        """Index of the first held slot from the indicator on (None when empty)."""
+        for step in range(self.capacity):
+            m = (self._indicator + step) % self.capacity
+            if self._slots[m] is not None:
+                return m
+        return None
+
+    def peek(self) -> Item | None:
+        """The batch the next ``sample`` returns, without using it (None when empty)."""
+        m = self._next_slot()
+        return None if m is None else self._slots[m].item  # type: ignore[union-attr]
+
     def sample(self) -> Item | None:
         """The batch at the indicator (None when empty); counts the use, retires the batch at its b_K-th
         use and scrolls the indicator to the next slot."""
-        for step in range(self.capacity):
-            m = (self._indicator + step) % self.capacity
-            slot = self._slots[m]
-            if slot is not None:
-                break
-        else:
+        m = self._next_slot()
+        if m is None:
             return None
+        slot = self._slots[m]
+        assert slot is not None
         slot.uses += 1
         self.served_total += 1
         self.served_transitions += slot.n_transitions

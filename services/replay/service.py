@@ -156,19 +156,21 @@ class ReplayService:
 
     def _answer_requests(self) -> None:
         while self.waiting and self.replay.occupancy:
-            stored = self.replay.sample()
+            stored = self.replay.peek()
             if stored is None:
                 return
-            stored.uses += 1
             arrays = stored.batch.arrays()
-            arrays["uses"] = np.full(stored.batch.n_sequences, stored.uses, dtype=np.int64)
+            arrays["uses"] = np.full(stored.batch.n_sequences, stored.uses + 1, dtype=np.int64)
             frames = encode("batch", arrays, {"actor_id": stored.actor_id, "sent_at": time.time()},
                             self._next_seq(), self.sender)
-            if self._send_to_a_waiting_learner(frames):
-                self.m_served.inc()
-                self.m_uses.observe(stored.uses)
-            self.m_occupancy.set(self.replay.occupancy)
-            self.m_waiting.set(len(self.waiting))
+            if not self._send_to_a_waiting_learner(frames):
+                break  # only stale requests were waiting: the batch keeps its use for a live learner
+            self.replay.sample()  # the use counts once the batch is on its way
+            stored.uses += 1
+            self.m_served.inc()
+            self.m_uses.observe(stored.uses)
+        self.m_occupancy.set(self.replay.occupancy)
+        self.m_waiting.set(len(self.waiting))
 
     def _send_to_a_waiting_learner(self, frames: list) -> bool:
         """Offer the batch to the oldest request whose learner connection still exists: a learner that
