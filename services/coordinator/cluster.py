@@ -172,7 +172,7 @@ class ClusterRun:
     def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
         started = time.perf_counter()
         with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress, \
-                (self.run_dir / TIMELINE_FILE).open("a") as timeline:
+                (self.run_dir / TIMELINE_FILE).open("w") as timeline:  # this run's, as summary.json
             while not stop.wait(self.cluster.scrape_interval_s):
                 failed = supervisor.poll()
                 if failed:

@@ -59,7 +59,6 @@ class ClusterView:
     counters: dict[str, MonotonicTotal] = field(default_factory=dict)
     latest_episode: dict[str, float] = field(default_factory=dict)
     weight_version: int = 0
-    _episodes_seen: dict[str, float] = field(default_factory=dict)
 
     COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
                 "dvc_trajectory_batches_received_total", "dvc_messages_rejected_total",
@@ -71,14 +70,15 @@ class ClusterView:
         finished an episode since its previous scrape (None otherwise)."""
         if samples is None:
             return None
+        episodes_counter = self.counters.get("dvc_episodes_total")
+        episodes_before = episodes_counter.last.get(process) if episodes_counter else None
         for name in self.COUNTERS:
             self.counters.setdefault(name, MonotonicTotal()).observe(process, total(samples, name))
         if "dvc_learner_weight_version" in samples:
             self.weight_version = int(total(samples, "dvc_learner_weight_version"))
         episodes = total(samples, "dvc_episodes_total")
-        if episodes <= 0 or episodes == self._episodes_seen.get(process):
+        if episodes <= 0 or episodes == episodes_before:
             return None
-        self._episodes_seen[process] = episodes
         report = {key: total(samples, name) for key, name in EPISODE_GAUGES.items() if name in samples}
         self.latest_episode.update(report)
         return report
