@@ -9,7 +9,6 @@ import struct
 from pathlib import Path
 
 import pytest
-import torch
 from click.testing import CliRunner
 
 from disastervc.common.experiments.plans import ABLATION_VARIANTS, PLANS, RunSpec, plan_heads_bk, plan_pois
@@ -32,12 +31,7 @@ METRICS = ("zeta", "sigma", "kappa", "xi", "energy_kj")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    previous = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(previous)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 # ---------------------------------------------------------------- presets and plans
@@ -227,6 +221,10 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     assert "metrics.png" in plots and any(p.startswith("curves") for p in plots)
     # --report-only renders the same report again from results.json, training nothing
     (out / "report.md").unlink()
+    other = "ablation" if experiment != "ablation" else "main"
+    wrong = CliRunner().invoke(main, [other, "--report-only", "--out", str(out)])
+    assert wrong.exit_code == 2 and f"holds the {experiment!r} experiment" in wrong.output
+    assert not (out / "report.md").exists()  # refused before writing anything
     again = CliRunner().invoke(main, [experiment, "--report-only", "--out", str(out)])
     assert again.exit_code == 0, again.output
     assert (out / "report.md").read_text() == report

@@ -4,7 +4,7 @@
   Tiny scenes, 20-slot episodes, a few hundred env steps, narrow networks. The numbers only show
   that the pipeline works; nothing has learned anything.
 * ``cpu`` — fits a 2-core laptop: the main comparison (six algorithms) plus the ablation (four
-  variants) take about 1.5-2 hours together (see :data:`CPU` for the arithmetic).
+  variants) took 40 minutes run side by side (see :data:`CPU` for the arithmetic).
 * ``paper`` — the paper's scale (section 6: P/U/snr0 grids, T = 400, 50 evaluation episodes, the
   full 5 x 4 grid of Table 2, 16 actors). Meant for a machine with a GPU and many cores.
 """
@@ -147,8 +147,8 @@ CPU = Preset(
 actor of 10 envs, 1.5k-4.5k-step runs with the CPU otherwise idle): drl-disastervc ~100 env steps/s
 (pixel control dominates), w/o PC ~400, w/o MHRA ~570, w/o both ~900, IMPACT ~930, CA2C ~1650,
 IMPALA ~1800. At 150k steps per run: main = 25 + 2.7 + 1.5 + 1.4 min of training, ablation = 25 +
-6.3 + 4.4 + 2.8 min, plus 1-2 min of greedy evaluation per learned run (10 episodes of 400 slots,
-one env at a time): ~1.5 h for the two together on an idle CPU; other jobs on the two cores can double it. Each
+6.3 + 4.4 + 2.8 min, plus 10-20 s of (sampled) evaluation per run. Measured on 2026-12-12: the two run
+at once with ``--jobs 2`` each took 35 and 40 min of wall time (docs/results/README.md). Each
 sweep (3 settings x six algorithms) is ~1.5-2 h; heads-bk (H in {1, 4, 16} x b_K in {1, 3}) ~2.5 h."""
 
 PAPER = Preset(

@@ -281,8 +281,9 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     return result
 
 
-def rewrite_report(out: Path) -> ExperimentResult:
-    """Render ``out/report.md`` and the plots again from ``out/results.json`` (nothing is trained)."""
+def rewrite_report(out: Path, experiment: str) -> ExperimentResult:
+    """Render ``out/report.md`` and the plots again from ``out/results.json`` (nothing is trained);
+    a ValueError, before anything is written, if that file holds another experiment."""
     from disastervc.common.experiments.plots import write_plots
     from disastervc.common.experiments.report import write_report
 
@@ -290,5 +291,7 @@ def rewrite_report(out: Path) -> ExperimentResult:
     if not path.exists():
         raise FileNotFoundError(f"no {path}: run the experiment first")
     result = load_results(path)
+    if result.experiment != experiment:
+        raise ValueError(f"it holds the {result.experiment!r} experiment, not {experiment!r}")
     write_report(result, out / "report.md", write_plots(result, out))
     return result

@@ -87,12 +87,9 @@ def main(experiment: str, preset_name: str, out: Path | None, device: str, seed:
     out = _check_writable(out if out is not None else Path("experiments") / f"{experiment}-{preset_name}")
     if report_only:
         try:
-            result = rewrite_report(out)
+            rewrite_report(out, experiment)
         except (FileNotFoundError, ValueError, KeyError) as exc:
-            raise click.UsageError(f"cannot read {out / 'results.json'}: {exc}") from None
-        if result.experiment != experiment:
-            raise click.UsageError(f"{out / 'results.json'} holds the {result.experiment!r} experiment, "
-                                   f"not {experiment!r}")
+            raise click.UsageError(f"cannot use {out / 'results.json'}: {exc}") from None
         click.echo(f"wrote {out / 'report.md'} and the plots from {out / 'results.json'}")
         return
     try:
