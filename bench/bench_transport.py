@@ -22,11 +22,11 @@ import json
 import multiprocessing as mp
 import os
 import platform
-import socket
 import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +38,7 @@ from disastervc.common.models.network import build_model
 from disastervc.common.wire.protocol import decode, encode
 from disastervc.common.wire.schemas import batch_schema, trajectory_schema, weights_schema
 from disastervc.common.wire.sockets import SocketConfig, bound_endpoint, make_socket, recv_message, send_message
+from disastervc.services.coordinator.cluster import free_port
 
 OBS_SHAPE = (2, 10, 50, 50)  # city-earthquake: (channel, z, x, y) of 20 m cubes
 T_STEPS = 15
@@ -82,23 +83,31 @@ def _receiver(mode: str, n_sequences: int, n_messages: int, ports: Any, results:
         sock = _bare_socket(ctx, zmq.PULL)
         sock.bind("tcp://127.0.0.1:*")
     ports.put(bound_endpoint(sock))
-    start = time.perf_counter()
-    total_bytes = 0
-    for index in range(n_messages + 1):  # message 0 is the warm-up: the clock starts when it lands
-        if mode == "protocol":
-            frames = recv_message(sock, timeout_ms=30_000)
-            assert frames is not None, "sender stalled"
-            message = decode(frames, schema)
-            assert message.arrays["obs"].shape[1] == n_sequences
-        else:
-            frames = sock.recv_multipart(copy=False)
+
+    def receive() -> list[Any]:
+        if mode != "protocol":
+            return sock.recv_multipart(copy=False)
+        frames = recv_message(sock, timeout_ms=30_000)
+        assert frames is not None, "sender stalled"
+        assert decode(frames, schema).arrays["obs"].shape[1] == n_sequences
+        return frames
+
+    results.put(_timed_receive(receive, n_messages))
+    sock.close(linger=0)
+    ctx.term()
+
+
+def _timed_receive(receive: Callable[[], list[Any]], n_messages: int) -> tuple[float, int]:
+    """Call ``receive`` n_messages + 1 times; message 0 is the warm-up and the clock starts when it lands:
+    (seconds, bytes) of the other n_messages."""
+    start, total_bytes = time.perf_counter(), 0
+    for index in range(n_messages + 1):
+        frames = receive()
         if index == 0:
             start = time.perf_counter()
         else:
             total_bytes += sum(len(frame) for frame in frames)
-    results.put((time.perf_counter() - start, total_bytes))
-    sock.close(linger=0)
-    ctx.term()
+    return time.perf_counter() - start, total_bytes
 
 
 def _sender(mode: str, n_sequences: int, n_messages: int, endpoint: str) -> None:
@@ -135,12 +144,6 @@ def measure_throughput(mode: str, n_sequences: int, n_messages: int) -> dict[str
 
 # --- actor -> replay -> learner ----------------------------------------------------------------------
 
-def _free_port() -> int:
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        return probe.getsockname()[1]
-
-
 def _bare_relay(inbound: str, outbound: str) -> None:
     """The bare chain's middle: PULL -> PUSH, frames forwarded as they came (no copy, no decode)."""
     ctx = zmq.Context()
@@ -171,27 +174,27 @@ def _chain_learner(mode: str, endpoint: str, n_messages: int) -> tuple[float, in
     else:
         sock = _bare_socket(ctx, zmq.PULL)
         sock.connect(endpoint)
-    start, total_bytes = time.perf_counter(), 0
-    for index in range(n_messages + 1):
-        if mode == "protocol":
-            frames = recv_message(sock, timeout_ms=60_000, copy=False)
-            assert frames is not None, "the replay stopped serving"
-            ask(index + 2)
-            decode(frames, schema)
-        else:
-            frames = sock.recv_multipart(copy=False)
-        if index == 0:
-            start = time.perf_counter()
-        else:
-            total_bytes += sum(len(frame) for frame in frames)
-    elapsed = time.perf_counter() - start
+    asked = 2
+
+    def receive() -> list[Any]:
+        nonlocal asked
+        if mode != "protocol":
+            return sock.recv_multipart(copy=False)
+        frames = recv_message(sock, timeout_ms=60_000, copy=False)
+        assert frames is not None, "the replay stopped serving"
+        ask(asked)  # keep the credit, as the learner does
+        asked += 1
+        decode(frames, schema)
+        return frames
+
+    timed = _timed_receive(receive, n_messages)
     sock.close(linger=0)
     ctx.term()
-    return elapsed, total_bytes
+    return timed
 
 
 def measure_via_replay(mode: str, n_sequences: int, n_messages: int) -> dict[str, float]:
-    inbound, outbound = f"tcp://127.0.0.1:{_free_port()}", f"tcp://127.0.0.1:{_free_port()}"
+    inbound, outbound = f"tcp://127.0.0.1:{free_port()}", f"tcp://127.0.0.1:{free_port()}"
     spawn = mp.get_context("spawn")
     if mode == "protocol":
         middle: Any = subprocess.Popen(

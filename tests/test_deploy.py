@@ -12,7 +12,6 @@ import json
 import re
 import shlex
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -34,6 +33,7 @@ from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.metrics import MetricsRegistry, write_file_sd
 from disastervc.common.training.settings import resolve_train_config
 from disastervc.common.wire.security import load_service_keys
+from disastervc.services.coordinator.cluster import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
@@ -93,12 +93,6 @@ def container(kind: str, name: str) -> dict[str, Any]:
 
 def config_toml() -> str:
     return objects()[("ConfigMap", "disastervc-config")]["data"]["config.toml"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def exported_series() -> set[str]:
@@ -536,6 +530,7 @@ def test_containerfile_copies_build_a_wheel_with_every_command_the_pods_run(tmp_
     for top in ("common", "services"):
         for init in (REPO / top).rglob("__init__.py"):
             assert f"disastervc/{top}/{init.relative_to(REPO / top).as_posix()}" in files, "a subpackage is missing"
-    assert {"disastervc/common/sim/scenes/city-earthquake.json", "disastervc/common/sim/scenes/tiny.json"} <= files
+    assert {"disastervc/common/sim/scenes/city-earthquake.json", "disastervc/common/sim/scenes/tiny.json",
+            "disastervc/common/experiments/data/reference_results.json"} <= files  # dvc-experiment reads it
     for command in ("dvc-replay", "dvc-learner", "dvc-actor", "dvc-cluster"):
         assert f"{command} = " in entry_points

@@ -23,12 +23,7 @@ CASES = [("drl-disastervc", {}), ("impala", {}), ("impact", {}), ("ca2c", {}),
          ("drl-disastervc", {"conv_channels": (32, 64), "fc_width": 256, "pc_channels": 32})]  # default widths
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def env_shapes(env: DisasterSimEnv) -> tuple[tuple[int, ...], int, tuple[int, int, int]]:

@@ -15,7 +15,6 @@ asserted here, which come from the same physics for every policy.
 
 import numpy as np
 import pytest
-import torch
 
 from disastervc.common.evaluation.evaluate import evaluate
 from disastervc.common.planners.random_policy import RandomPolicy
@@ -38,13 +37,7 @@ RUNS = {
 }
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """One torch thread: on two shared cores a second thread slows the small convolutions down."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

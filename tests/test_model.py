@@ -26,8 +26,8 @@ def test_output_shapes(obs_shape, use_mhra, use_pc):
     assert out.hidden.shape == (3, config.fc_width)
     if use_pc:
         assert out.pc_q.shape == (3, 2, math.prod(DIMS), *net.pc_grid_shape)
-        grid = tuple(o // c for o, c in zip(obs_shape[1:], net.pc_cell_shape, strict=True))
-        assert net.pc_grid_shape == grid
+        # pixel control scores the cells of the first convolution's output grid
+        assert net.pc_grid_shape == tuple(net.conv1(torch.rand(1, *obs_shape)).shape[2:])
     else:
         assert out.pc_q is None
     assert isinstance(net.mhra1, MHRA) == use_mhra and isinstance(net.mhra2, MHRA) == use_mhra

@@ -69,10 +69,10 @@ def test_return_scale_rejects_bad_settings(decay, floor):
         ReturnScale(decay=decay, floor=floor)
 
 
+@pytest.mark.usefixtures("one_torch_thread")
 def test_learner_divides_rewards_by_the_running_scale():
     """Multiplying every reward by 1000 changes no loss with normalisation (the value head sees the
     same targets), and does without it: the normalised learner is invariant to the reward's unit."""
-    torch.set_num_threads(1)
     torch.manual_seed(0)
     envs = BatchedDisasterSim("tiny", n_envs=2, T=4)
     config = make_algo_config("ca2c", **SMALL)
