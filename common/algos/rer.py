@@ -17,7 +17,7 @@ Generic over the item, not thread-safe: a service wraps it in its own lock.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Generic, TypeVar
+from typing import Generic, TypeVar, cast
 
 Item = TypeVar("Item")
 
@@ -106,7 +106,7 @@ class RepetitiveReplay(Generic[Item]):
         if empty:
             self._slots[empty[0]] = new
             return
-        held = [slot for slot in self._slots if slot is not None]
+        held = cast(list[_Slot[Item]], self._slots)  # no empty slot: every one holds a batch
         victim = max(range(self.capacity), key=lambda m: (held[m].uses, -held[m].added_index))
         self.dropped_batches += 1
         self.dropped_transitions += held[victim].n_transitions
