@@ -307,6 +307,20 @@ def test_non_finite_floats(bad_value: float) -> None:
     assert reason_of(encode("stats", weights, {}, 0, "l"), None) == "nonfinite"
 
 
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+@pytest.mark.parametrize("size", [1, 7, 4099, 300_001])
+@pytest.mark.parametrize("bad_value", [np.nan, np.inf, -np.inf])
+def test_a_non_finite_float_is_found_wherever_it_sits(bad_value: float, size: int, dtype: type) -> None:
+    # first, middle and last element: a vectorised or blocked pass must not skip a head or a tail
+    rng = np.random.default_rng(size)
+    for position in sorted({0, size // 2, size - 1}):
+        values = rng.standard_normal(size).astype(dtype)
+        values[position] = bad_value
+        assert reason_of(encode("stats", {"v": values}, {}, 0, "l"), None) == "nonfinite", position
+    clean = rng.standard_normal(size).astype(dtype)
+    np.testing.assert_array_equal(decode(encode("stats", {"v": clean}, {}, 0, "l"), None).arrays["v"], clean)
+
+
 def test_large_finite_floats_whose_sum_overflows_are_accepted() -> None:
     huge = np.full(8, np.finfo(np.float32).max, np.float32)
     huge[::2] *= -1  # mixed signs too: the partial sums may hit +inf and -inf
