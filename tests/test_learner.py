@@ -1,7 +1,9 @@
 """AlgoConfig, TrajectoryBatch, Learner and ActorPolicy on batches rolled out in the real tiny scene."""
 
+import copy
 import dataclasses
 import io
+import warnings
 
 import numpy as np
 import pytest
@@ -129,6 +131,23 @@ def test_first_update_on_fresh_batch_is_on_policy(tiny_envs):
     assert replayed.mean_ratio != pytest.approx(1.0, abs=1e-6)  # the learner moved after the first update
 
 
+def test_update_on_a_read_only_batch_reads_it_in_place(tiny_envs):
+    # the learner service hands Learner.update observations that are read-only views of ZeroMQ frames
+    envs, obs = tiny_envs
+    learner, policy = make_learner("drl-disastervc", {}, envs)
+    twin = copy.deepcopy(learner)
+    batch = rollout(policy, envs, obs, np.random.default_rng(4))
+    frozen = TrajectoryBatch.from_arrays({name: np.frombuffer(array.tobytes(), array.dtype).reshape(array.shape)
+                                          for name, array in batch.arrays().items()})
+    assert not frozen.obs.flags.writeable
+    pristine = {name: array.copy() for name, array in frozen.arrays().items()}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # torch's "not writable" warning is handled, not leaked
+        stats = learner.update(frozen)
+    assert stats.as_dict() == twin.update(batch).as_dict()
+    assert all(np.array_equal(frozen.arrays()[name], pristine[name]) for name in pristine)
+
+
 def save_and_load(state: dict) -> dict:
     buffer = io.BytesIO()
     torch.save(state, buffer)
@@ -213,6 +232,7 @@ def test_batch_validation_names_the_field(tiny_envs):
     bad_value = dataclasses.replace(batch, behaviour_logp=np.full_like(batch.behaviour_logp, np.nan))
     with pytest.raises(ValueError, match="behaviour_logp holds non-finite"):
         bad_value.validate(obs_shape, 6)
+    bad_value.validate(obs_shape, 6, check_finite=False)  # where the wire's decode already looked
     with pytest.raises(ValueError, match="obs has shape"):
         batch.validate((2, 10, 50, 50), 6)
     joined = TrajectoryBatch.concat([batch, batch])

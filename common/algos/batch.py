@@ -51,10 +51,12 @@ class TrajectoryBatch:
         return self.unroll_length * self.n_sequences
 
     def validate(self, obs_shape: Sequence[int], n_action_components: int,
-                 action_dims: Sequence[int] | None = None) -> None:
+                 action_dims: Sequence[int] | None = None, *, check_finite: bool = True) -> None:
         """Raise ValueError naming the first field whose dtype or shape is wrong or whose values are
         not finite. ``obs_shape`` is (2, Z, X, Y); ``n_action_components`` is U * 3; with
-        ``action_dims`` (n_polar, n_azimuth, n_distance) every action index must be below its dim."""
+        ``action_dims`` (n_polar, n_azimuth, n_distance) every action index must be below its dim.
+        ``check_finite=False`` skips the NaN/inf pass (1.8 ms on a 32 MB batch) where the wire's
+        ``decode`` against a trajectory or batch schema has just made it."""
         for name, dtype in _DTYPES.items():
             value = getattr(self, name)
             if not isinstance(value, np.ndarray):
@@ -70,7 +72,7 @@ class TrajectoryBatch:
             if got != tuple(shape) or T < 1 or B < 1:
                 raise ValueError(f"TrajectoryBatch.{name} has shape {got}, expected {tuple(shape)} "
                                  f"(T={T} steps, B={B} sequences, obs {tuple(obs_shape)})")
-        for name in ("obs", "rewards", "behaviour_logp"):
+        for name in ("obs", "rewards", "behaviour_logp") if check_finite else ():
             if not np.isfinite(getattr(self, name)).all():
                 raise ValueError(f"TrajectoryBatch.{name} holds non-finite values")
         if (self.actions < 0).any():

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -54,6 +55,20 @@ class LearnerStats:
         return dataclasses.asdict(self)
 
 
+def _tensor(array: np.ndarray) -> torch.Tensor:
+    """A CPU tensor on ``array``'s memory, without a copy where it is contiguous.
+
+    A read-only array (a batch decoded straight from its ZeroMQ frames) is shared too: torch warns
+    that it cannot mark the tensor read-only, and nothing in :meth:`Learner.update` writes into its
+    inputs (tests/test_learner.py updates on read-only batches and checks they are unchanged)."""
+    array = np.ascontiguousarray(array)
+    if array.flags.writeable:
+        return torch.from_numpy(array)
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
+        return torch.from_numpy(array)
+
+
 def make_optimizer(config: AlgoConfig, parameters: Sequence[nn.Parameter]) -> torch.optim.Optimizer:
     if config.optimizer == "rmsprop":  # IMPALA's settings
         return torch.optim.RMSprop(parameters, lr=config.lr, alpha=0.99, eps=0.01)
@@ -89,8 +104,7 @@ class Learner:
         ``batch`` is trusted: in-process batches come from a RolloutWorker, and the services run
         ``TrajectoryBatch.validate`` on what arrives from the wire before it gets here (once, not once
         per use of a replayed batch)."""
-        data = {name: torch.from_numpy(np.ascontiguousarray(array)).to(self.device)
-                for name, array in batch.arrays().items()}
+        data = {name: _tensor(array).to(self.device) for name, array in batch.arrays().items()}
         T, B = batch.unroll_length, batch.n_sequences
         loss_terms, terms = self._losses(data, T, B)
         total = losses.total_loss(loss_terms, self.config)

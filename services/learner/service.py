@@ -150,10 +150,12 @@ class LearnerService:
         self._request_batch()  # keep the credit: one request out for every batch taken
         try:
             message = decode(frames, self.schema)
-            # decoded arrays are read-only views of the frames; torch wants memory it may write
-            arrays = {k: np.array(v) for k, v in message.arrays.items() if k != "uses"}
+            # the arrays are read-only views of the frames: the observations (all but a few kB of the
+            # batch) stay so, Learner.update only reads them; the small arrays are copied
+            arrays = {k: v if k == "obs" else np.array(v) for k, v in message.arrays.items() if k != "uses"}
             batch = TrajectoryBatch.from_arrays(arrays)
-            batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims)
+            batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims,
+                           check_finite=False)  # decode checked it against the schema
         except ProtocolError as exc:
             self.m_rejected.labels(reason=exc.reason).inc()
             self.rejections.warning(exc.reason, "rejected a batch (%s): %s", exc.reason, exc.detail)

@@ -121,7 +121,8 @@ class ReplayService:
         try:
             message = decode(frames, self.trajectory_schema)
             batch = TrajectoryBatch.from_arrays(message.arrays)
-            batch.validate(self.obs_shape, self.n_action_components, self.action_dims)
+            batch.validate(self.obs_shape, self.n_action_components, self.action_dims,
+                           check_finite=False)  # decode checked it against the schema
         except ProtocolError as exc:
             self._reject(exc.reason, exc.detail)
             return
