@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from disastervc.common.algos.config import make_algo_config
-from disastervc.common.models.mhra import MHRA
+from disastervc.common.models.mhra import MHRA, cube_coordinates
 from disastervc.common.models.network import build_model
 
 DIMS = (5, 8, 5)
@@ -46,56 +46,82 @@ def test_wrong_observation_shape_is_rejected():
         net(torch.zeros(1, 2, 10, 50, 50))
 
 
-def reference_mhra(module: MHRA, tokens: torch.Tensor) -> torch.Tensor:
-    """Eq 15 per head with explicit softmax, then concat, FC, shortcut and LayerNorm."""
+def reference_mhra(module: MHRA, tokens: torch.Tensor, positions: torch.Tensor) -> torch.Tensor:
+    """Eq 15 per head with explicit softmax on [LN(e), pos], then concat, FC and the shortcut."""
     H, g = module.heads, module.head_dim
-    qkv = tokens @ module.qkv.weight.T + module.qkv.bias
+    normed = nn.functional.layer_norm(tokens, (tokens.shape[-1],), module.norm.weight, module.norm.bias)
+    inputs = torch.cat([normed, positions.expand(tokens.shape[0], -1, -1)], dim=-1)
+    qkv = inputs @ module.qkv.weight.T + module.qkv.bias
     q, k, v = qkv.split(H * g, dim=-1)
     heads = []
     for h in range(H):
         qh, kh, vh = (x[..., h * g:(h + 1) * g] for x in (q, k, v))
         weights = torch.softmax(qh @ kh.transpose(-1, -2) / math.sqrt(g), dim=-1)
         heads.append(weights @ vh)
-    mixed = torch.cat(heads, dim=-1) @ module.out.weight.T + module.out.bias
-    return nn.functional.layer_norm(tokens + mixed, (tokens.shape[-1],), module.norm.weight, module.norm.bias)
+    return tokens + torch.cat(heads, dim=-1) @ module.out.weight.T + module.out.bias
+
+
+def trained_looking(module: MHRA) -> MHRA:
+    """The output projection starts at zero (the module is the identity); give it weights."""
+    nn.init.normal_(module.out.weight, std=0.5)
+    nn.init.normal_(module.out.bias, std=0.5)
+    return module
+
+
+def test_untrained_mhra_is_the_identity():
+    module = MHRA(channels=8, heads=2, head_dim=4)
+    features = torch.randn(3, 8, 2, 3, 4)
+    torch.testing.assert_close(module(features), features)
+
+
+def test_cube_coordinates_span_each_axis_in_flatten_order():
+    positions = cube_coordinates((2, 3, 1))
+    assert positions.shape == (6, 3)
+    torch.testing.assert_close(positions[:, 0], torch.tensor([-1.0, -1, -1, 1, 1, 1]))
+    torch.testing.assert_close(positions[:, 1], torch.tensor([-1.0, 0, 1, -1, 0, 1]))
+    assert torch.all(positions[:, 2] == 0)  # a one-cube axis sits at its centre
 
 
 @pytest.mark.parametrize("heads", [1, 4, 16])
 def test_mhra_matches_eq15_written_out(heads):
     torch.manual_seed(1)
-    module = MHRA(channels=12, heads=heads, head_dim=3)
+    module = trained_looking(MHRA(channels=12, heads=heads, head_dim=3))
     features = torch.randn(2, 12, 2, 3, 4)
     out = module(features)
     assert out.shape == features.shape
     tokens = features.flatten(2).transpose(1, 2)
-    expected = reference_mhra(module, tokens).transpose(1, 2).reshape(features.shape)
+    expected = reference_mhra(module, tokens, cube_coordinates((2, 3, 4))).transpose(1, 2).reshape(features.shape)
     torch.testing.assert_close(out, expected, rtol=1e-5, atol=1e-5)
 
 
 def test_mhra_qkv_is_a_1x1x1_convolution():
     torch.manual_seed(2)
     module = MHRA(channels=6, heads=2, head_dim=4)
-    conv = nn.Conv3d(6, 24, kernel_size=1)
-    conv.weight.data = module.qkv.weight.data.reshape(24, 6, 1, 1, 1).clone()
+    conv = nn.Conv3d(9, 24, kernel_size=1)  # 6 feature channels and the 3 coordinates of each cube
+    conv.weight.data = module.qkv.weight.data.reshape(24, 9, 1, 1, 1).clone()
     conv.bias.data = module.qkv.bias.data.clone()
-    features = torch.randn(2, 6, 3, 3, 3)
+    features = torch.randn(2, 9, 3, 3, 3)
     via_linear = module.qkv(features.flatten(2).transpose(1, 2))
     torch.testing.assert_close(via_linear, conv(features).flatten(2).transpose(1, 2), rtol=1e-5, atol=1e-5)
 
 
-def test_permuting_cubes_permutes_the_mhra_output():
+def test_permuting_cubes_with_their_coordinates_permutes_the_mhra_output():
     torch.manual_seed(3)
-    module = MHRA(channels=8, heads=4, head_dim=2)
-    features = torch.randn(2, 8, 3, 4, 5)
-    permutation = torch.randperm(3 * 4 * 5)
-    permuted = features.flatten(2)[:, :, permutation].reshape(features.shape)
-    out = module(features).flatten(2)
-    out_of_permuted = module(permuted).flatten(2)
-    torch.testing.assert_close(out_of_permuted, out[:, :, permutation], rtol=1e-5, atol=1e-5)
+    module = trained_looking(MHRA(channels=8, heads=4, head_dim=2))
+    tokens = torch.randn(2, 60, 8)
+    positions = cube_coordinates((3, 4, 5))
+    permutation = torch.randperm(60)
+    out = module.forward_tokens(tokens, positions)
+    out_of_permuted = module.forward_tokens(tokens[:, permutation], positions[permutation])
+    torch.testing.assert_close(out_of_permuted, out[:, permutation], rtol=1e-5, atol=1e-5)
+    # the positions are an input: the same cubes at other places give other outputs
+    assert not torch.allclose(module.forward_tokens(tokens[:, permutation], positions), out[:, permutation])
     # the attention really mixes cubes: changing one cube changes the others' outputs
-    changed = features.clone()
-    changed[:, :, 0, 0, 0] += 5.0
-    assert not torch.allclose(module(changed).flatten(2)[:, :, 1:], out[:, :, 1:])
+    changed = tokens.clone()
+    changed[:, 0] += 5.0
+    assert not torch.allclose(module.forward_tokens(changed, positions)[:, 1:], out[:, 1:])
+    with pytest.raises(ValueError, match="positions must be"):
+        module.forward_tokens(tokens, positions[:-1])
 
 
 def test_pixel_control_shortcuts_agree_with_the_full_q():

@@ -25,7 +25,21 @@ from disastervc.common.algos.normalization import ReturnScale
 from disastervc.common.algos.objectives import PolicyTerms, pixel_control_term, policy_terms
 from disastervc.common.models.network import DisasterVCNet, ModelOutput, build_model
 
-CHECKPOINT_FORMAT = 1
+CHECKPOINT_FORMAT = 2
+"""2: MHRA reads each cube's coordinates and normalises its branch (pre-LN, a different set of
+weights); a format-1 checkpoint loads only where it has no MHRA (``use_mhra`` False)."""
+
+
+def check_checkpoint_format(state: dict[str, Any]) -> None:
+    """Raise ValueError unless ``state`` (a :meth:`Learner.state_dict`) fits this version's networks."""
+    found = state.get("format")
+    if found == 1 and isinstance(state.get("config"), dict) and state["config"].get("use_mhra") is False:
+        return  # no MHRA: its weights are those of today's network
+    if found == 1:
+        raise ValueError("checkpoint format 1 holds the earlier MHRA (no cube coordinates, LayerNorm after "
+                         "the shortcut), whose weights do not fit this network: train it again")
+    if found != CHECKPOINT_FORMAT:
+        raise ValueError(f"checkpoint format {found!r} is not {CHECKPOINT_FORMAT}")
 
 
 @dataclass(frozen=True)
@@ -208,8 +222,7 @@ class Learner:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output; a checkpoint of another algorithm or shape raises ValueError."""
-        if state.get("format") != CHECKPOINT_FORMAT:
-            raise ValueError(f"checkpoint format {state.get('format')!r} is not {CHECKPOINT_FORMAT}")
+        check_checkpoint_format(state)
         mine = {"config_name": self.config.name, "obs_shape": list(self.obs_shape), "n_uvs": self.n_uvs,
                 "action_dims": list(self.action_dims)}
         for key, value in mine.items():

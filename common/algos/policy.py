@@ -10,6 +10,7 @@ import torch
 
 from disastervc.common.algos.config import AlgoConfig
 from disastervc.common.algos.distributions import sample_actions
+from disastervc.common.algos.learner import check_checkpoint_format
 from disastervc.common.models.network import build_model
 
 
@@ -62,6 +63,7 @@ class ActorPolicy:
     def from_checkpoint(cls, state: dict[str, Any], device: str | torch.device = "cpu") -> ActorPolicy:
         """The acting model of a :meth:`Learner.state_dict` checkpoint (e.g. ``torch.load(path,
         weights_only=True)``), with the checkpoint's weight version, for evaluation."""
+        check_checkpoint_format(state)
         policy = cls(state["obs_shape"], state["n_uvs"], state["action_dims"],
                      AlgoConfig.from_dict(state["config"]), device=device)
         weights = {name: tensor.detach().cpu().numpy() for name, tensor in state["model"].items()}
