@@ -24,16 +24,18 @@ from disastervc.common.training.serial import SerialTrainer
 
 SIM_PARAMS = {"penalty": 0.0}
 EVAL_EPISODES = 16
-# per algorithm: env steps and AlgoConfig overrides, sized to train in about 1 (CA2C) and 2
+# per algorithm: env steps and AlgoConfig overrides, sized to train in about 1 (CA2C) and 5
 # (DRL-DisasterVC) minutes on one core of this 2-core machine. lr 2e-3 (the paper's 7e-4 learns the
-# same, about twice as slowly). DRL-DisasterVC keeps its learner (RER with b_K = 3, target network,
-# GAE-V-trace with the clipped target surrogate, pixel control) on narrower layers and without MHRA:
-# with MHRA it is 3 times slower per step on this CPU and, in five runs of 60k-150k steps, stalled
-# at zeta 0.57-0.63 (sampled), where the plain 3D CNN reached 0.76 in 120k steps.
+# same, about twice as slowly). DRL-DisasterVC is the whole model and learner (MHRA with H = 4, pixel
+# control, RER with b_K = 3, target network, GAE-V-trace with the clipped target surrogate) on
+# narrower layers, with entropy weight 0.003: at 0.01 the policy stays within 0.5 nats of uniform and
+# the full model ends at zeta 0.59-0.64 (sampled). Measured at 120k steps, seeds 0/1/2, zeta and xi:
+# 0.73/0.67/0.64 and 0.0049/0.0036/0.0033; the plain 3D CNN (use_mhra=False) gets 0.74/0.83 and
+# 0.0053/0.0091 at seeds 0/1, at a third of the cost per step.
 RUNS = {
     "ca2c": (100_000, {"lr": 2e-3}),
     "drl-disastervc": (120_000, {"lr": 2e-3, "conv_channels": (16, 32), "fc_width": 128, "pc_channels": 16,
-                                 "use_mhra": False}),
+                                 "entropy_weight": 0.003}),
 }
 
 
@@ -47,7 +49,7 @@ def random_baseline() -> dict[str, float]:
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(420)
+@pytest.mark.timeout(900)
 @pytest.mark.parametrize("algo", list(RUNS))
 def test_training_beats_random_on_tiny(algo, random_baseline, tmp_path):
     steps, overrides = RUNS[algo]
