@@ -68,6 +68,10 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
     replay = parse_samples((run_dir / "metrics" / "replay.prom").read_text())
     uses = {labels["le"]: value for labels, value in replay["dvc_replay_uses_per_batch_bucket"]}
     assert uses["1.0"] < uses["3.0"] == total(replay, "dvc_replay_uses_per_batch_count")
+    # and sent the later uses as batch ids (the learner held those batches), none of which it missed
+    assert 0 < total(replay, "dvc_replay_batches_repeated_total") <= uses["3.0"] - uses["1.0"]
+    learner = parse_samples((run_dir / "metrics" / "learner.prom").read_text())
+    assert total(learner, "dvc_messages_rejected_total") == 0
     # every /metrics text parses and holds the expected names
     for name in ("actor0", "actor1", "learner", "replay"):
         text = (run_dir / "metrics" / f"{name}.prom").read_text()

@@ -1,5 +1,6 @@
 """The replay service in a thread, over real loopback sockets: requests left behind by a learner that
-reconnected, and batches whose actions lie outside the action space."""
+reconnected, batches whose actions lie outside the action space, and later uses sent as batch ids to
+a learner that holds the batch (with the learner's store of them)."""
 
 from __future__ import annotations
 
@@ -94,3 +95,60 @@ def test_actions_outside_the_action_space_are_rejected_and_not_stored(replay):
     assert service.replay.occupancy == 0
     push(context, cluster, batch(action_value=4), seq=2)
     assert wait_until(lambda: service.replay.occupancy == 1)
+
+
+def ask(dealer: zmq.Socket, seq: int, held: object = None):
+    meta = {"batch_size": 6} if held is None else {"batch_size": 6, "held": held}
+    dealer.send_multipart(encode("batch_request", {}, meta, seq, "test-learner"))
+    frames = recv_message(dealer, 5000)
+    return None if frames is None else decode(frames)
+
+
+def test_a_use_of_a_batch_the_learner_holds_goes_as_its_id_alone(replay):
+    cluster, service, context = replay
+    push(context, cluster, batch(), seq=1)
+    assert wait_until(lambda: service.replay.occupancy == 1)
+    dealer = context.socket(zmq.DEALER)
+    dealer.connect(cluster.batches)
+    first = ask(dealer, 1)
+    assert first.kind == "batch" and first.arrays["uses"].tolist() == [1, 1] and "obs" in first.arrays
+    batch_id = first.meta["batch_id"]
+    second = ask(dealer, 2, held=[batch_id + 7, batch_id])
+    assert second.kind == "batch_repeat" and second.meta["batch_id"] == batch_id
+    assert set(second.arrays) == {"uses"} and second.arrays["uses"].tolist() == [2, 2]
+    assert service.replay.occupancy == 0  # b_K = 2 uses: retired, whichever way they went
+    assert service.m_repeats._value.get() == 1 and service.m_served._value.get() == 2
+    push(context, cluster, batch(), seq=2)
+    third = ask(dealer, 3, held=[batch_id])  # a new batch: not held, so sent whole with a new id
+    assert third.kind == "batch" and third.meta["batch_id"] == batch_id + 1
+    dealer.close(linger=0)
+
+
+@pytest.mark.parametrize("held", ["0", [True], [-1], [0.5], list(range(300))])
+def test_a_request_with_a_malformed_held_list_is_rejected(replay, held):
+    cluster, service, context = replay
+    dealer = context.socket(zmq.DEALER)
+    dealer.connect(cluster.batches)
+    dealer.send_multipart(encode("batch_request", {}, {"batch_size": 6, "held": held}, 1, "test-learner"))
+    assert wait_until(lambda: service.m_rejected.labels(reason="meta")._value.get() == 1)
+    assert not service.waiting
+    push(context, cluster, batch(), seq=1)
+    assert ask(dealer, 2, held=[]).kind == "batch"  # and it still answers a well-formed request
+    dealer.close(linger=0)
+
+
+def test_the_learner_keeps_the_most_recently_used_batches_of_the_current_replay():
+    from disastervc.services.learner.service import HeldBatches
+
+    held = HeldBatches(capacity=2)
+    first, second, third = batch(1), batch(2), batch(3)
+    held.keep("replay-a", 0, first)
+    held.keep("replay-a", 1, second)
+    assert held.get("replay-a", 0) is first  # 0 is now the most recently used
+    held.keep("replay-a", 2, third)  # evicts 1, the least recently used
+    assert held.ids() == [0, 2] and held.get("replay-a", 1) is None
+    assert held.get("replay-b", 0) is None  # a restarted replay's ids name other batches
+    assert held.ids() == []  # so the next requests list none of the old ones
+    off = HeldBatches(capacity=0)
+    off.keep("replay-a", 0, first)
+    assert off.ids() == [] and off.get("replay-a", 0) is None

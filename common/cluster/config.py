@@ -46,6 +46,11 @@ class ClusterConfig:
     """The learner re-sends its latest weights this often, so actors that join late get them."""
     batch_prefetch: int = 2
     """Batch requests the learner keeps outstanding, so a batch is in flight while it updates."""
+    learner_held_batches: int | None = None
+    """Batches the learner keeps after their first use, so the replay can send later uses as their id
+    alone (``batch_repeat``) instead of the whole batch again. None: b_M + batch_prefetch + 2 where the
+    algorithm replays (RER; every batch the replay still holds is then among them), 0 where it does
+    not; 0 turns it off. Memory: that many batches (32 MB each on city-earthquake)."""
     weights_wait_s: float = 120.0
     """How long a new actor waits for its first weights before it gives up (exit status 3)."""
     restart_budget: int = 5
@@ -95,6 +100,10 @@ class ClusterConfig:
             minimum = 1 if name in at_least_one else 0
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"cluster.{name} must be an integer >= {minimum}, got {value!r}")
+
+        held = self.learner_held_batches
+        if held is not None and (isinstance(held, bool) or not isinstance(held, int) or held < 0):
+            raise ValueError(f"cluster.learner_held_batches must be an integer >= 0 (or unset), got {held!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -25,9 +25,13 @@ class Kind(StrEnum):
     WEIGHTS = "weights"
     """learner -> actors (PUB): model state tensors, meta ``version``."""
     BATCH_REQUEST = "batch_request"
-    """learner -> replay: meta ``batch_size`` (sequences wanted)."""
+    """learner -> replay: meta ``batch_size`` (sequences wanted) and optional ``held``, the
+    ``batch_id`` s of this replay's batches that the learner keeps (at most MAX_HELD_BATCHES ints)."""
     BATCH = "batch"
-    """replay -> learner: trajectories concatenated along B, optional ``uses`` per sequence."""
+    """replay -> learner: trajectories concatenated along B, optional ``uses`` per sequence, and
+    (meta ``batch_id``) the replay's number for the batch."""
+    BATCH_REPEAT = "batch_repeat"
+    """replay -> learner: serve again the batch ``batch_id`` that the learner said it holds; ``uses`` only."""
     HEARTBEAT = "heartbeat"
     """any -> coordinator or peer: liveness only."""
     STATS = "stats"
@@ -162,10 +166,22 @@ def batch_schema(obs_shape: tuple[int, int, int, int] | None = None, n_action_di
     return MessageSchema(kind=Kind.BATCH, arrays=arrays, limits=limits or DecodeLimits())
 
 
+def batch_repeat_schema() -> MessageSchema:
+    """Replay -> learner: another use of a batch the learner holds; ``uses`` int64 (B,) and meta
+    ``batch_id`` int, nothing else (a few hundred bytes where the batch itself is megabytes)."""
+    return MessageSchema(kind=Kind.BATCH_REPEAT, arrays={"uses": ArraySpec(("int64",), ("B",))},
+                         meta_fields={"batch_id": (int,)},
+                         limits=DecodeLimits(max_message_bytes=2**16, max_header_bytes=2**16, max_arrays=1))
+
+
 def weights_schema(limits: DecodeLimits | None = None) -> MessageSchema:
     """Learner -> actors: any tensor names, float32, finite; meta ``version`` int."""
     return MessageSchema(kind=Kind.WEIGHTS, other_arrays=ArraySpec(("float32",)),
                          meta_fields={"version": (int,)}, limits=limits or DecodeLimits())
+
+
+MAX_HELD_BATCHES = 256
+"""Most batch ids a batch_request may list as ``held``."""
 
 
 def batch_request_schema() -> MessageSchema:
@@ -186,5 +202,5 @@ def default_schemas(obs_shape: tuple[int, int, int, int] | None = None,
                     n_action_dims: int | None = None) -> dict[str, MessageSchema]:
     """kind -> schema for every kind, for a socket that may carry several."""
     schemas = [trajectory_schema(obs_shape, n_action_dims), batch_schema(obs_shape, n_action_dims),
-               weights_schema(), batch_request_schema(), heartbeat_schema(), stats_schema()]
+               batch_repeat_schema(), weights_schema(), batch_request_schema(), heartbeat_schema(), stats_schema()]
     return {schema.kind: schema for schema in schemas}

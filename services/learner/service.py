@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import os
 import time
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -34,12 +35,49 @@ from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
-from disastervc.common.wire.schemas import batch_schema
+from disastervc.common.wire.schemas import batch_repeat_schema, batch_schema
 from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
 LOSS_TERMS = ("total_loss", "policy_loss", "value_loss", "entropy", "pc_loss")
+
+
+class HeldBatches:
+    """The batches this learner was sent whole, by the replay's ``batch_id``, the most recently used
+    kept: a batch_repeat (a later use of one of them) is served from here. Only the current replay's
+    batches are kept (a restarted replay numbers its batches afresh)."""
+
+    def __init__(self, capacity: int) -> None:
+        self.capacity = capacity
+        self.replay: str | None = None
+        self._batches: OrderedDict[int, TrajectoryBatch] = OrderedDict()
+
+    def ids(self) -> list[int]:
+        return list(self._batches)
+
+    def keep(self, replay: str, batch_id: int, batch: TrajectoryBatch) -> None:
+        if self.capacity == 0:
+            return
+        if replay != self.replay:
+            self.replay = replay
+            self._batches.clear()
+        self._batches[batch_id] = batch
+        self._batches.move_to_end(batch_id)
+        while len(self._batches) > self.capacity:
+            self._batches.popitem(last=False)
+
+    def get(self, replay: str, batch_id: int) -> TrajectoryBatch | None:
+        """The batch, or None; a batch_repeat from another replay (a restarted one, whose ids name
+        other batches) also empties the store, so that the next requests list nothing of the old one."""
+        if replay != self.replay:
+            self.replay = replay
+            self._batches.clear()
+            return None
+        batch = self._batches.get(batch_id)
+        if batch is not None:
+            self._batches.move_to_end(batch_id)
+        return batch
 
 
 class LearnerService:
@@ -71,7 +109,11 @@ class LearnerService:
         self.seq = 0
         self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
         self.republish = RepublishTimer(cluster.republish_interval_s)
-        self.schema = batch_schema(self.obs_shape, self.n_uvs * 3)
+        self.schemas = {"batch": batch_schema(self.obs_shape, self.n_uvs * 3), "batch_repeat": batch_repeat_schema()}
+        held = cluster.learner_held_batches
+        if held is None:
+            held = self.algo.b_M + cluster.batch_prefetch + 2 if self.algo.use_rer else 0
+        self.held = HeldBatches(held)
         self.rejections = RateLimitedLogger(log, interval_s=10.0)
         self.last_checkpoint_update = self.learner.updates
         self._metrics(metrics)
@@ -139,7 +181,8 @@ class LearnerService:
 
     def _request_batch(self) -> None:
         assert self.dealer is not None
-        frames = encode("batch_request", {}, {"batch_size": self.algo.batch_size}, self._next_seq(), self.sender)
+        meta = {"batch_size": self.algo.batch_size, "held": self.held.ids()}
+        frames = encode("batch_request", {}, meta, self._next_seq(), self.sender)
         send_message(self.dealer, frames, zmq.NOBLOCK)
 
     def _receive_batch(self, timeout_ms: int) -> TrajectoryBatch | None:
@@ -147,15 +190,33 @@ class LearnerService:
         frames = recv_message(self.dealer, timeout_ms, copy=False)
         if frames is None:
             return None
-        self._request_batch()  # keep the credit: one request out for every batch taken
         try:
-            message = decode(frames, self.schema)
-            # the arrays are read-only views of the frames: the observations (all but a few kB of the
-            # batch) stay so, Learner.update only reads them; the small arrays are copied
-            arrays = {k: v if k == "obs" else np.array(v) for k, v in message.arrays.items() if k != "uses"}
-            batch = TrajectoryBatch.from_arrays(arrays)
-            batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims,
-                           check_finite=False)  # decode checked it against the schema
+            return self._take_batch(frames)
+        finally:
+            self._request_batch()  # keep the credit: one request out for every batch taken (listing it if held)
+
+    def _take_batch(self, frames: list) -> TrajectoryBatch | None:
+        try:
+            message = decode(frames, self.schemas)
+            batch_id = message.meta.get("batch_id")
+            if message.kind == "batch_repeat":
+                batch = self.held.get(message.sender, message.meta["batch_id"])
+                if batch is None:  # evicted here since the request listed it; the use is lost
+                    raise ProtocolError("unknown_batch", f"batch_repeat of batch {message.meta['batch_id']}, "
+                                                         "which this learner no longer holds")
+                if message.arrays["uses"].shape != batch.weight_version.shape:
+                    raise ProtocolError("shape", f"batch_repeat of batch {batch_id} with "
+                                                 f"{message.arrays['uses'].shape[0]} sequences, it has "
+                                                 f"{batch.n_sequences}")
+            else:
+                # the arrays are read-only views of the frames: the observations (all but a few kB of
+                # the batch) stay so, Learner.update only reads them; the small arrays are copied
+                arrays = {k: v if k == "obs" else np.array(v) for k, v in message.arrays.items() if k != "uses"}
+                batch = TrajectoryBatch.from_arrays(arrays)
+                batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims,
+                               check_finite=False)  # decode checked it against the schema
+                if isinstance(batch_id, int) and not isinstance(batch_id, bool):
+                    self.held.keep(message.sender, batch_id, batch)
         except ProtocolError as exc:
             self.m_rejected.labels(reason=exc.reason).inc()
             self.rejections.warning(exc.reason, "rejected a batch (%s): %s", exc.reason, exc.detail)

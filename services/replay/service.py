@@ -5,6 +5,11 @@ The learner asks on a ROUTER socket (``batch_request``) and keeps requests outst
 answered the moment a batch is held, so the learner never waits while one is available. When the
 learner is slow, memory stays bounded: the replay stops reading while all b_M slots are held, so the
 PULL socket's high-water mark pushes back on the actors.
+
+Each batch gets a ``batch_id``. A learner that keeps the batches it was sent lists their ids in its
+requests (``held``); a use of a batch it holds goes out as a ``batch_repeat`` of a few hundred bytes
+(the batch id and the new use counts) instead of the batch's megabytes again, so of b_K uses only the
+first moves the batch over the network.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
-from disastervc.common.wire.schemas import batch_request_schema, trajectory_schema
+from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_request_schema, trajectory_schema
 from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 
@@ -36,7 +41,27 @@ DRAIN_PER_POLL = 16
 class StoredBatch:
     batch: TrajectoryBatch
     actor_id: int
+    batch_id: int
     uses: int = 0
+
+
+@dataclass(frozen=True)
+class Request:
+    """One outstanding batch_request: the learner connection it came on and the batch ids it holds."""
+
+    identity: bytes
+    held: frozenset[int]
+
+
+def held_batch_ids(meta: dict) -> frozenset[int]:
+    """The ``held`` ids of a batch_request's meta (none if absent); ProtocolError("meta") unless a list
+    of at most MAX_HELD_BATCHES ints >= 0."""
+    held = meta.get("held", [])
+    if (not isinstance(held, list) or len(held) > MAX_HELD_BATCHES
+            or not all(isinstance(i, int) and not isinstance(i, bool) and i >= 0 for i in held)):
+        raise ProtocolError("meta", f"held must be a list of at most {MAX_HELD_BATCHES} batch ids, "
+                                    f"got {held!r:.80}")
+    return frozenset(held)
 
 
 class ReplayService:
@@ -58,7 +83,8 @@ class ReplayService:
         self.router = make_socket(self.context, zmq.ROUTER, cluster.sockets, bind=cluster.batches,
                                   security=self.keys)
         self.router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a vanished learner is an error, not a silent drop
-        self.waiting: deque[bytes] = deque()
+        self.waiting: deque[Request] = deque()
+        self.next_batch_id = 0
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components)
         self.request_schema = batch_request_schema()
         self.sender = sender_id("replay")
@@ -70,6 +96,8 @@ class ReplayService:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
+        self.m_repeats = metrics.counter("dvc_replay_batches_repeated_total",
+                                         "Uses sent as a batch_repeat: the id only, the learner held the batch.")
         self.m_dropped_batches = metrics.counter(
             "dvc_replay_batches_dropped_total", "Batches evicted before their b_K uses (learner too slow).")
         self.m_dropped_transitions = metrics.counter(
@@ -131,7 +159,9 @@ class ReplayService:
             return
         before = self.replay.dropped_transitions
         before_batches = self.replay.dropped_batches
-        self.replay.add(StoredBatch(batch=batch, actor_id=int(message.meta["actor_id"])), batch.n_transitions)
+        self.replay.add(StoredBatch(batch=batch, actor_id=int(message.meta["actor_id"]), batch_id=self.next_batch_id),
+                        batch.n_transitions)
+        self.next_batch_id += 1
         self.m_received.inc()
         self.m_dropped_transitions.inc(self.replay.dropped_transitions - before)
         self.m_dropped_batches.inc(self.replay.dropped_batches - before_batches)
@@ -148,11 +178,11 @@ class ReplayService:
                 return
             identity, body = frames[0], frames[1:]
             try:
-                decode(body, self.request_schema)
+                held = held_batch_ids(decode(body, self.request_schema).meta)
             except ProtocolError as exc:
                 self._reject(exc.reason, exc.detail)
                 continue
-            self.waiting.append(bytes(identity.buffer if hasattr(identity, "buffer") else identity))
+            self.waiting.append(Request(bytes(identity.buffer if hasattr(identity, "buffer") else identity), held))
         self.m_waiting.set(len(self.waiting))
 
     def _answer_requests(self) -> None:
@@ -160,32 +190,40 @@ class ReplayService:
             stored = self.replay.peek()
             if stored is None:
                 return
-            arrays = stored.batch.arrays()
-            arrays["uses"] = np.full(stored.batch.n_sequences, stored.uses + 1, dtype=np.int64)
-            frames = encode("batch", arrays, {"actor_id": stored.actor_id, "sent_at": time.time()},
-                            self._next_seq(), self.sender)
-            if not self._send_to_a_waiting_learner(frames):
+            request = self._send_to_a_waiting_learner(stored)
+            if request is None:
                 break  # only stale requests were waiting: the batch keeps its use for a live learner
             self.replay.sample()  # the use counts once the batch is on its way
             stored.uses += 1
             self.m_served.inc()
+            if stored.batch_id in request.held:
+                self.m_repeats.inc()
             self.m_uses.observe(stored.uses)
         self.m_occupancy.set(self.replay.occupancy)
         self.m_waiting.set(len(self.waiting))
 
-    def _send_to_a_waiting_learner(self, frames: list) -> bool:
-        """Offer the batch to the oldest request whose learner connection still exists: a learner that
-        reconnected (Lazy Pirate) left requests behind under an identity that is gone."""
+    def _frames_for(self, stored: StoredBatch, request: Request) -> list:
+        """The whole batch, or only its id and new use counts where the learner holds it already."""
+        uses = np.full(stored.batch.n_sequences, stored.uses + 1, dtype=np.int64)
+        meta = {"actor_id": stored.actor_id, "sent_at": time.time(), "batch_id": stored.batch_id}
+        if stored.batch_id in request.held:
+            return encode("batch_repeat", {"uses": uses}, meta, self._next_seq(), self.sender)
+        return encode("batch", {**stored.batch.arrays(), "uses": uses}, meta, self._next_seq(), self.sender)
+
+    def _send_to_a_waiting_learner(self, stored: StoredBatch) -> Request | None:
+        """Offer the batch to the oldest request whose learner connection still exists (a learner that
+        reconnected, Lazy Pirate, left requests behind under an identity that is gone): the request it
+        went to, or None."""
         while self.waiting:
-            identity = self.waiting.popleft()
+            request = self.waiting.popleft()
             try:
-                if send_message(self.router, [identity, *frames]):
-                    return True
+                if send_message(self.router, [request.identity, *self._frames_for(stored, request)]):
+                    return request
             except zmq.ZMQError as exc:
                 if exc.errno != zmq.EHOSTUNREACH:
                     raise
                 self.m_stale.inc()
-        return False
+        return None
 
     def _next_seq(self) -> int:
         self.seq += 1
