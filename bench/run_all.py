@@ -20,6 +20,8 @@ from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 HERE = Path(__file__).parent
 RLLIB_PYTHON = HERE / ".venv-rllib" / "bin" / "python"
 XI_TARGET = 0.003
@@ -73,6 +75,14 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         rows.append(_row("1 simulator", f"batched N={best_n}, env steps/s", batched, sim["obs_copy_per_s"][best_n],
                          f"writing {best_n} observation arrays (per array)", ">= 30,000",
                          batched >= sim["targets"]["batched_env_steps_per_s"]))
+        fit = step_cost_fit(sim["batched_env_steps_per_s"])
+        if fit is not None:
+            fixed_us, per_env_us = fit
+            sizes = ", ".join(sim["batched_env_steps_per_s"])
+            rows.append(_row("1 simulator", f"cost of a step fixed per call, us (fit over batched N = {sizes})",
+                             fixed_us, 1e6 / single, "one env's whole step, us", "-", None))
+            rows.append(_row("1 simulator", "cost of a step per env, us (same fit)", per_env_us, None, "-", "-",
+                             None))
     transport = results.get("transport")
     if transport:
         for entry in transport["throughput"]:
@@ -131,6 +141,19 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
                                      figures["overhead_share"], None, "-", "< 10%",
                                      figures["overhead_share"] < 0.10, unit="share"))
     return rows
+
+
+def step_cost_fit(batched_rates: dict[str, float]) -> tuple[float, float] | None:
+    """Least-squares line through the seconds one batched step takes against its N envs: (fixed
+    microseconds per call, microseconds per env). The fixed part is what a step costs whatever the
+    number of envs (Python and NumPy calls on small arrays); where it is close to one env's whole step,
+    that call overhead, not the arithmetic, bounds the single env. None with fewer than 2 sizes."""
+    if len(batched_rates) < 2:
+        return None
+    sizes = np.array([float(n) for n in batched_rates])
+    seconds = sizes / np.array(list(batched_rates.values()), dtype=float)
+    per_env, fixed = np.polyfit(sizes, seconds, 1)
+    return float(fixed * 1e6), float(per_env * 1e6)
 
 
 def _time_to_xi(results: dict[str, Any] | None) -> tuple[float | None, float | None]:
@@ -196,7 +219,11 @@ def markdown(results: dict[str, Any], rows: list[dict[str, Any]]) -> str:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="a smoke run of every benchmark (meaningless numbers)")
+    parser.add_argument("--report-only", action="store_true",
+                        help="measure nothing: rebuild results.json and RESULTS.md from the last run's part files")
     args = parser.parse_args()
+    if args.report_only:
+        return report_only()
     parts: dict[str, int] = {}
     started = time.perf_counter()
     for stale in HERE.glob("results_*.json"):  # a part that fails must not report an older run's figures
@@ -219,11 +246,19 @@ def main() -> int:
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
                     "load_average_1min_at_end": os.getloadavg()[0]},
         "parts": parts, "wall_s": round(time.perf_counter() - started, 1),
-        "sim": load("results_sim.json"), "transport": load("results_transport.json"),
-        "learner": load("results_learner.json"), "cluster": load("results_cluster.json"),
-        "cluster_impact": load("results_cluster_impact.json"), "rllib": load("results_rllib.json"),
+        **{key: load(name) for key, name in PARTS.items()},
     }
     write_sim_profiles(results["sim"])
+    write_report(results)
+    return 0 if all(code == 0 for code in parts.values()) else 1
+
+
+PARTS = {"sim": "results_sim.json", "transport": "results_transport.json", "learner": "results_learner.json",
+         "cluster": "results_cluster.json", "cluster_impact": "results_cluster_impact.json",
+         "rllib": "results_rllib.json"}
+
+
+def write_report(results: dict[str, Any]) -> None:
     rows = summary_rows(results)
     results["summary"] = rows
     (HERE / "results.json").write_text(json.dumps(results, indent=1) + "\n")
@@ -231,7 +266,19 @@ def main() -> int:
     (HERE / "RESULTS.md").write_text(table)
     print("\n" + table)
     print(f"wrote {HERE / 'results.json'} and {HERE / 'RESULTS.md'}")
-    return 0 if all(code == 0 for code in parts.values()) else 1
+
+
+def report_only() -> int:
+    """The table again from the part files of the last full run (e.g. after a change to the table);
+    the run's date, exit codes and wall time come from its results.json."""
+    previous = load("results.json")
+    if previous is None:
+        print(f"no {HERE / 'results.json'}: run the benchmarks first (make bench)", file=sys.stderr)
+        return 1
+    results = {key: previous[key] for key in ("finished_utc", "quick", "machine", "parts", "wall_s")}
+    results.update({key: load(name) for key, name in PARTS.items()})
+    write_report(results)
+    return 0
 
 
 if __name__ == "__main__":

@@ -44,3 +44,33 @@ def test_a_part_that_did_not_run_is_named():
     data["parts"] = {"bench_rllib.py": -1, "bench_sim.py": 0}
     table = run_all.markdown(data, run_all.summary_rows(data))
     assert "bench_rllib.py (-1)" in table and "bench_sim.py (0)" not in table
+
+
+def test_the_step_cost_splits_into_a_fixed_part_per_call_and_a_part_per_env():
+    # seconds per batched step = 250 us + 16 us per env
+    rates = {str(n): n / (250e-6 + 16e-6 * n) for n in (8, 32, 64)}
+    fixed_us, per_env_us = run_all.step_cost_fit(rates)
+    assert abs(fixed_us - 250.0) < 1e-6 and abs(per_env_us - 16.0) < 1e-6
+    assert run_all.step_cost_fit({"8": 1000.0}) is None
+    sim = {"single_env_steps_per_s": 4000.0, "obs_copy_per_s": {"1": 2e5, "64": 4e4},
+           "batched_env_steps_per_s": {**rates}, "targets": {"single_env_steps_per_s": 1e4,
+                                                            "batched_env_steps_per_s": 3e4}}
+    sim["obs_copy_per_s"].update({n: 4e4 for n in rates})
+    fixed = row(run_all.summary_rows({"sim": sim}), "fixed per call")
+    assert abs(fixed["ours"] - 250.0) < 1e-6 and fixed["reference"] == 250.0  # 1 / 4000 steps/s
+
+
+def test_report_only_rebuilds_the_table_from_the_part_files(tmp_path, monkeypatch):
+    import json
+    monkeypatch.setattr(run_all, "HERE", tmp_path)
+    assert run_all.report_only() == 1  # nothing measured yet
+    run = results(80.0, 90.0)
+    previous = {"finished_utc": "then", "quick": False, "machine": run["machine"], "parts": run["parts"],
+                "wall_s": 1.0}
+    (tmp_path / "results.json").write_text(json.dumps(previous))
+    (tmp_path / "results_cluster_impact.json").write_text(json.dumps(run["cluster_impact"]))
+    (tmp_path / "results_rllib.json").write_text(json.dumps(run["rllib"]))
+    assert run_all.report_only() == 0
+    table = (tmp_path / "RESULTS.md").read_text()
+    assert "(then)" in table and "| 80.00 | 90.00 | RLlib APPO |" in table
+    assert json.loads((tmp_path / "results.json").read_text())["summary"]
