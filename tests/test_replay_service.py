@@ -152,3 +152,12 @@ def test_the_learner_keeps_the_most_recently_used_batches_of_the_current_replay(
     off = HeldBatches(capacity=0)
     off.keep("replay-a", 0, first)
     assert off.ids() == [] and off.get("replay-a", 0) is None
+
+
+@pytest.mark.parametrize("bad", [-1, 257, True, "8"])
+def test_the_learners_store_is_bounded_by_what_a_request_may_list(bad):
+    from disastervc.common.config.loader import ConfigError
+
+    assert ClusterConfig.from_dict({"learner_held_batches": 256}).learner_held_batches == 256
+    with pytest.raises(ConfigError, match="learner_held_batches"):
+        ClusterConfig.from_dict({"learner_held_batches": bad})

@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 from disastervc.common.cluster.hosts import HostConfig, check_hosts
 from disastervc.common.config.loader import build_dataclass
+from disastervc.common.wire.schemas import MAX_HELD_BATCHES
 from disastervc.common.wire.security import check_curve_settings
 from disastervc.common.wire.sockets import SocketConfig
 
@@ -48,9 +49,10 @@ class ClusterConfig:
     """Batch requests the learner keeps outstanding, so a batch is in flight while it updates."""
     learner_held_batches: int | None = None
     """Batches the learner keeps after their first use, so the replay can send later uses as their id
-    alone (``batch_repeat``) instead of the whole batch again. None: b_M + batch_prefetch + 2 where the
-    algorithm replays (RER; every batch the replay still holds is then among them), 0 where it does
-    not; 0 turns it off. Memory: that many batches (32 MB each on city-earthquake)."""
+    alone (``batch_repeat``) instead of the whole batch again; at most MAX_HELD_BATCHES (256), the ids
+    a request may list. None: b_M + batch_prefetch + 2 where the algorithm replays (RER; every batch
+    the replay still holds is then among them), 0 where it does not; 0 turns it off. Memory: that
+    many batches (32 MB each on city-earthquake)."""
     weights_wait_s: float = 120.0
     """How long a new actor waits for its first weights before it gives up (exit status 3)."""
     restart_budget: int = 5
@@ -102,8 +104,10 @@ class ClusterConfig:
                 raise ValueError(f"cluster.{name} must be an integer >= {minimum}, got {value!r}")
 
         held = self.learner_held_batches
-        if held is not None and (isinstance(held, bool) or not isinstance(held, int) or held < 0):
-            raise ValueError(f"cluster.learner_held_batches must be an integer >= 0 (or unset), got {held!r}")
+        if held is not None and (isinstance(held, bool) or not isinstance(held, int)
+                                 or not 0 <= held <= MAX_HELD_BATCHES):
+            raise ValueError(f"cluster.learner_held_batches must be an integer from 0 to {MAX_HELD_BATCHES} "
+                             f"(what a batch request may list), or unset; got {held!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

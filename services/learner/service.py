@@ -35,7 +35,7 @@ from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
-from disastervc.common.wire.schemas import batch_repeat_schema, batch_schema
+from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_repeat_schema, batch_schema
 from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
 
@@ -112,7 +112,7 @@ class LearnerService:
         self.schemas = {"batch": batch_schema(self.obs_shape, self.n_uvs * 3), "batch_repeat": batch_repeat_schema()}
         held = cluster.learner_held_batches
         if held is None:
-            held = self.algo.b_M + cluster.batch_prefetch + 2 if self.algo.use_rer else 0
+            held = min(self.algo.b_M + cluster.batch_prefetch + 2, MAX_HELD_BATCHES) if self.algo.use_rer else 0
         self.held = HeldBatches(held)
         self.rejections = RateLimitedLogger(log, interval_s=10.0)
         self.last_checkpoint_update = self.learner.updates
