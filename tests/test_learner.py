@@ -14,6 +14,8 @@ from disastervc.common.algos.config import ALGO_NAMES, AlgoConfig, make_algo_con
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.sim import DisasterSimEnv
+from disastervc.common.sim.batched import BatchedDisasterSim
+from disastervc.common.training.rollout import RolloutWorker
 
 UNROLL, SEQUENCES = 5, 2
 SMALL = {"unroll_length": UNROLL, "batch_size": UNROLL * SEQUENCES, "t_tar": 2, "t_sync": 3,
@@ -146,6 +148,22 @@ def test_update_on_a_read_only_batch_reads_it_in_place(tiny_envs):
         stats = learner.update(frozen)
     assert stats.as_dict() == twin.update(batch).as_dict()
     assert all(np.array_equal(frozen.arrays()[name], pristine[name]) for name in pristine)
+
+
+def test_rollout_worker_batches_continue_the_episodes_and_own_their_observations():
+    envs = BatchedDisasterSim("tiny", n_envs=2, T=4)
+    config = make_algo_config("impact", **SMALL)
+    policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, config)
+    worker = RolloutWorker(envs, policy, unroll_length=3, seed=0)
+    first, _, _ = worker.collect()
+    kept = first.obs.copy()
+    second, _, _ = worker.collect()
+    assert np.array_equal(first.obs, kept)  # the next unroll wrote elsewhere
+    assert not np.shares_memory(first.obs, second.obs)
+    np.testing.assert_array_equal(second.obs[0], first.obs[-1])  # the same episodes go on
+    for batch in (first, second):
+        batch.validate(envs.obs_shape, envs.n_uvs * 3, envs.action_dims)
+    assert worker.env_steps == 2 * 3 * 2
 
 
 def save_and_load(state: dict) -> dict:

@@ -36,34 +36,39 @@ class RolloutWorker:
         self._obs = envs.reset(seed=seed).copy()
         self.env_steps = 0
         n, shape, components = envs.n_envs, envs.obs_shape, envs.n_uvs * 3
-        self._obs_buffer = np.zeros((unroll_length + 1, n, *shape), dtype=np.float32)
+        self._obs_shape = (unroll_length + 1, n, *shape)
         self._actions = np.zeros((unroll_length, n, components), dtype=np.int64)
         self._rewards = np.zeros((unroll_length, n), dtype=np.float32)
         self._logp = np.zeros((unroll_length, n), dtype=np.float32)
         self._dones = np.zeros((unroll_length, n), dtype=bool)
 
     def collect(self) -> tuple[TrajectoryBatch, list[FinishedEpisode], RolloutTiming]:
-        """One unroll; returns fresh arrays (the batch may be sent or stored while the next is made)."""
+        """One unroll; returns fresh arrays (the batch may be sent or stored while the next is made).
+
+        The observations go straight into a new array that the batch then owns: cheaper than filling
+        one buffer and copying it out (32 MB on city-earthquake), the largest cost of an actor outside
+        its env and policy."""
         timing = RolloutTiming()
         finished: list[FinishedEpisode] = []
-        self._obs_buffer[0] = self._obs
+        obs_buffer = np.empty(self._obs_shape, dtype=np.float32)
+        obs_buffer[0] = self._obs
         version = self.policy.version
         for t in range(self.unroll_length):
             started = time.perf_counter()
-            actions, logp = self.policy.act(self._obs_buffer[t], self.generator)
+            actions, logp = self.policy.act(obs_buffer[t], self.generator)
             stepped = time.perf_counter()
             obs, rewards, terminated, truncated, info = self.envs.step(actions)
             timing.policy_s += stepped - started
             timing.env_s += time.perf_counter() - stepped
-            self._obs_buffer[t + 1] = obs
+            obs_buffer[t + 1] = obs
             self._actions[t] = actions
             self._rewards[t] = rewards
             self._logp[t] = logp
             self._dones[t] = terminated | truncated
             finished.extend(info.finished)
-        self._obs = self._obs_buffer[-1].copy()
+        self._obs = obs_buffer[-1].copy()
         self.env_steps += self.unroll_length * self.envs.n_envs
-        batch = TrajectoryBatch(obs=self._obs_buffer.copy(), actions=self._actions.copy(),
+        batch = TrajectoryBatch(obs=obs_buffer, actions=self._actions.copy(),
                                 rewards=self._rewards.copy(), behaviour_logp=self._logp.copy(),
                                 dones=self._dones.copy(),
                                 weight_version=np.full(self.envs.n_envs, version, dtype=np.int64))
