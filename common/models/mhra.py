@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 from torch import nn
 from torch.nn import functional as F  # noqa: N812 (the torch convention)
@@ -10,9 +12,11 @@ COORDINATES = 3
 """Each cube's (z, x, y) position, in [-1, 1] per axis, appended to its features before f_q, f_k, f_v."""
 
 
+@functools.lru_cache(maxsize=32)
 def cube_coordinates(grid: tuple[int, ...], device: torch.device | None = None) -> torch.Tensor:
     """(Z * X * Y, 3): the centre of every cube of ``grid``, each axis spanning [-1, 1] (0 on a
-    one-cube axis), in the order of ``features.flatten(2)``."""
+    one-cube axis), in the order of ``features.flatten(2)``. Cached per grid and device (every forward
+    pass asks); the tensor is shared, so callers must not write into it."""
     axes = [torch.linspace(-1.0, 1.0, n, device=device) if n > 1 else torch.zeros(1, device=device)
             for n in grid]
     return torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, len(grid))
