@@ -10,6 +10,7 @@ from typing import Any
 import click
 
 from disastervc.common.algos.config import ALGO_NAMES
+from disastervc.common.evaluation.report import format_number
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.telemetry.logging_setup import setup_logging
 from disastervc.common.wire.security import (
@@ -71,7 +72,7 @@ def report_and_exit(result: RunResult) -> None:
     click.echo(f"env steps {summary['env_steps']}, updates {summary['updates']}, episodes {summary['episodes']}, "
                f"weight version {summary['weight_version']}, {summary['wall_s']} s")
     if "zeta" in summary:
-        click.echo("evaluation: " + ", ".join(f"{k} {summary[k]:.3f}"
+        click.echo("evaluation: " + ", ".join(f"{k} {format_number(summary[k], 3)}"  # xi ~1e-4 must not read 0.000
                                                      for k in ("zeta", "sigma", "kappa", "xi", "energy_kj")))
     if summary["failed"]:
         click.echo(f"failed: {', '.join(summary['failed'])} (see {result.run_dir / 'logs'})", err=True)
