@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import logging
+import random
 import socket
 import sys
 import time
@@ -38,7 +39,34 @@ TIMELINE_FILE = "timeline.jsonl"
 """RUN_DIR file of one line per scrape (see ``ClusterRun._write_timeline``)."""
 
 
+_HANDED_OUT: set[int] = set()
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(low), int(high)
+    except (OSError, ValueError):
+        return 32768, 60999  # Linux's default
+
+
 def free_port(host: str = "127.0.0.1") -> int:
+    """A port nothing listens on, below the kernel's ephemeral range where it can: a ZeroMQ socket that
+    connects before its peer binds retries from ephemeral local ports, and TCP on loopback connects to
+    itself when the local port it draws is the one it dials (the port is then held, and the peer's bind
+    fails with "Address already in use"). Ports outside the range are never drawn as local ports."""
+    low, _ = _ephemeral_range()
+    candidates = random.Random().sample(range(max(1024, low - 12_000), low), 64) if low > 2048 else []
+    for port in candidates:
+        if port in _HANDED_OUT:  # not yet bound by whoever got it: do not give it twice
+            continue
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            try:
+                probe.bind((host, port))
+            except OSError:
+                continue
+        _HANDED_OUT.add(port)
+        return port
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
         probe.bind((host, 0))
         return int(probe.getsockname()[1])
