@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -17,7 +18,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
-from disastervc.services.coordinator.cluster import free_port
+from disastervc.services.coordinator.cluster import ephemeral_port_floor, free_port
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 
 pytestmark = pytest.mark.slow
@@ -39,6 +40,16 @@ def alive(pid: int) -> bool:
     except ProcessLookupError:
         return False
     return True
+
+
+def test_free_ports_lie_below_the_ephemeral_range_and_are_never_handed_out_twice():
+    # a port the kernel may draw as a connection's local port can be taken by a socket dialling it
+    ports = [free_port() for _ in range(40)]
+    assert len(set(ports)) == len(ports)
+    assert all(1024 <= port < ephemeral_port_floor() for port in ports)
+    for port in ports[:5]:
+        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+            probe.bind(("127.0.0.1", port))  # really free
 
 
 def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):

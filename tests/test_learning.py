@@ -28,8 +28,9 @@ EVAL_EPISODES = 16
 # (DRL-DisasterVC) minutes on one core of this 2-core machine. lr 2e-3 (the paper's 7e-4 learns the
 # same, about twice as slowly). DRL-DisasterVC is the whole model and learner (MHRA with H = 4, pixel
 # control, RER with b_K = 3, target network, GAE-V-trace with the clipped target surrogate) on
-# narrower layers, with entropy weight 0.003: at 0.01 the policy stays within 0.5 nats of uniform and
-# the full model ends at zeta 0.59-0.64 (sampled). Measured at 120k steps, seeds 0/1/2, zeta and xi:
+# narrower layers, with entropy weight 0.003: at 0.01 the full model ended at zeta 0.59 and 0.64
+# (seeds 0/1, sampled), its entropy at 9.2-9.5 nats of the uniform 10.6 over the last updates against
+# 8.6-9.1 at 0.003. Measured at 120k steps, seeds 0/1/2, zeta and xi:
 # 0.73/0.67/0.64 and 0.0049/0.0036/0.0033; the plain 3D CNN (use_mhra=False) gets 0.74/0.83 and
 # 0.0053/0.0091 at seeds 0/1, at a third of the cost per step.
 RUNS = {

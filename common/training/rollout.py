@@ -36,7 +36,7 @@ class RolloutWorker:
         self._obs = envs.reset(seed=seed).copy()
         self.env_steps = 0
         n, shape, components = envs.n_envs, envs.obs_shape, envs.n_uvs * 3
-        self._obs_shape = (unroll_length + 1, n, *shape)
+        self._obs_buffer_shape = (unroll_length + 1, n, *shape)
         self._actions = np.zeros((unroll_length, n, components), dtype=np.int64)
         self._rewards = np.zeros((unroll_length, n), dtype=np.float32)
         self._logp = np.zeros((unroll_length, n), dtype=np.float32)
@@ -50,7 +50,7 @@ class RolloutWorker:
         its env and policy."""
         timing = RolloutTiming()
         finished: list[FinishedEpisode] = []
-        obs_buffer = np.empty(self._obs_shape, dtype=np.float32)
+        obs_buffer = np.empty(self._obs_buffer_shape, dtype=np.float32)
         obs_buffer[0] = self._obs
         version = self.policy.version
         for t in range(self.unroll_length):

@@ -287,6 +287,9 @@ def _check_finite(name: str, array: np.ndarray) -> None:
         raise ProtocolError("nonfinite", f"array {name!r} holds NaN or infinite values")
 
 
+_BLAS_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
+
+
 def _all_finite(array: np.ndarray) -> bool:
     """Whether no element is NaN or +-inf, in one allocation-free pass in the common case.
 
@@ -302,9 +305,6 @@ def _all_finite(array: np.ndarray) -> bool:
             if np.isfinite(np.dot(flat, flat)):
                 return True
     return bool(np.isfinite(flat.min()) and np.isfinite(flat.max()))
-
-
-_BLAS_FLOATS = (np.dtype(np.float32), np.dtype(np.float64))
 
 
 def _check_against_schema(schema: MessageSchema, arrays: dict[str, np.ndarray], meta: dict[str, Any]) -> None:

@@ -42,12 +42,12 @@ TIMELINE_FILE = "timeline.jsonl"
 _HANDED_OUT: set[int] = set()
 
 
-def _ephemeral_range() -> tuple[int, int]:
+def ephemeral_port_floor() -> int:
+    """The lowest port the kernel draws as a local port for outgoing connections."""
     try:
-        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
-        return int(low), int(high)
-    except (OSError, ValueError):
-        return 32768, 60999  # Linux's default
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768  # Linux's default
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -55,8 +55,8 @@ def free_port(host: str = "127.0.0.1") -> int:
     connects before its peer binds retries from ephemeral local ports, and TCP on loopback connects to
     itself when the local port it draws is the one it dials (the port is then held, and the peer's bind
     fails with "Address already in use"). Ports outside the range are never drawn as local ports."""
-    low, _ = _ephemeral_range()
-    candidates = random.Random().sample(range(max(1024, low - 12_000), low), 64) if low > 2048 else []
+    low = ephemeral_port_floor()
+    candidates = random.sample(range(max(1024, low - 12_000), low), 64) if low > 2048 else []
     for port in candidates:
         if port in _HANDED_OUT:  # not yet bound by whoever got it: do not give it twice
             continue

@@ -198,11 +198,11 @@ class LearnerService:
     def _take_batch(self, frames: list) -> TrajectoryBatch | None:
         try:
             message = decode(frames, self.schemas)
-            batch_id = message.meta.get("batch_id")
+            batch_id = message.meta.get("batch_id")  # required in a batch_repeat, optional in a batch
             if message.kind == "batch_repeat":
-                batch = self.held.get(message.sender, message.meta["batch_id"])
+                batch = self.held.get(message.sender, batch_id)
                 if batch is None:  # evicted here since the request listed it; the use is lost
-                    raise ProtocolError("unknown_batch", f"batch_repeat of batch {message.meta['batch_id']}, "
+                    raise ProtocolError("unknown_batch", f"batch_repeat of batch {batch_id}, "
                                                          "which this learner no longer holds")
                 if message.arrays["uses"].shape != batch.weight_version.shape:
                     raise ProtocolError("shape", f"batch_repeat of batch {batch_id} with "
