@@ -51,9 +51,17 @@ install_python_tools() {
     "$VENV/bin/python" -m pip install --quiet --disable-pip-version-check "${PIP_PACKAGES[@]}"
 }
 
+# Prints the first line of a command's output. Not `cmd | head -n 1`: head exits after one line, a
+# command that writes more then dies of SIGPIPE, and under pipefail the whole script fails with 141.
+first_line() {
+    local out
+    out=$("$@" 2>&1)
+    printf '%s\n' "${out%%$'\n'*}"
+}
+
 install_prometheus
 install_python_tools
-promtool --version 2>&1 | head -n 1
+first_line promtool --version
 "$VENV/bin/kubernetes-validate" --version
-"$VENV/bin/kubectl" version --client 2>&1 | head -n 1
+first_line "$VENV/bin/kubectl" version --client
 "$VENV/bin/hadolint" --version
