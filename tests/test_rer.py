@@ -34,6 +34,19 @@ def test_peek_shows_the_next_sample_without_using_it():
     assert replay.sample() == "b" and replay.peek() is None
 
 
+def test_peek_uses_counts_the_uses_of_the_batch_peek_shows():
+    replay = RepetitiveReplay(capacity=2, max_uses=3)
+    assert replay.peek_uses() is None
+    replay.add("a", n_transitions=5)
+    replay.add("b", n_transitions=5)
+    seen = []
+    for _ in range(6):
+        seen.append((replay.peek(), replay.peek_uses()))
+        replay.sample()
+    assert seen == [("a", 0), ("b", 0), ("a", 1), ("b", 1), ("a", 2), ("b", 2)]
+    assert replay.peek_uses() is None  # both retired at their third use
+
+
 def test_a_retired_slot_is_refilled_by_the_latest_batch_and_the_indicator_moves_on():
     replay = RepetitiveReplay(capacity=3, max_uses=2)
     for name in "abc":

@@ -125,6 +125,11 @@ class RepetitiveReplay(Generic[Item]):
         m = self._next_slot()
         return None if m is None else self._slots[m].item  # type: ignore[union-attr]
 
+    def peek_uses(self) -> int | None:
+        """Uses so far of the batch ``peek`` returns (None when empty)."""
+        m = self._next_slot()
+        return None if m is None else self._slots[m].uses  # type: ignore[union-attr]
+
     def sample(self) -> Item | None:
         """The batch at the indicator (None when empty); counts the use, retires the batch at its b_K-th
         use and scrolls the indicator to the next slot."""

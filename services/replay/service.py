@@ -42,7 +42,6 @@ class StoredBatch:
     batch: TrajectoryBatch
     actor_id: int
     batch_id: int
-    uses: int = 0
 
 
 @dataclass(frozen=True)
@@ -187,43 +186,43 @@ class ReplayService:
 
     def _answer_requests(self) -> None:
         while self.waiting and self.replay.occupancy:
-            stored = self.replay.peek()
-            if stored is None:
+            stored, used = self.replay.peek(), self.replay.peek_uses()
+            if stored is None or used is None:
                 return
-            request = self._send_to_a_waiting_learner(stored)
+            request, repeat = self._send_to_a_waiting_learner(stored, used + 1)
             if request is None:
                 break  # only stale requests were waiting: the batch keeps its use for a live learner
             self.replay.sample()  # the use counts once the batch is on its way
-            stored.uses += 1
             self.m_served.inc()
-            if stored.batch_id in request.held:
+            if repeat:
                 self.m_repeats.inc()
-            self.m_uses.observe(stored.uses)
+            self.m_uses.observe(used + 1)
         self.m_occupancy.set(self.replay.occupancy)
         self.m_waiting.set(len(self.waiting))
 
-    def _frames_for(self, stored: StoredBatch, request: Request) -> list:
-        """The whole batch, or only its id and new use counts where the learner holds it already."""
-        uses = np.full(stored.batch.n_sequences, stored.uses + 1, dtype=np.int64)
+    def _frames_for(self, stored: StoredBatch, use: int, repeat: bool) -> list:
+        """The whole batch, or only its id and the count ``use`` this is where the learner holds it already."""
+        uses = np.full(stored.batch.n_sequences, use, dtype=np.int64)
         meta = {"actor_id": stored.actor_id, "sent_at": time.time(), "batch_id": stored.batch_id}
-        if stored.batch_id in request.held:
+        if repeat:
             return encode("batch_repeat", {"uses": uses}, meta, self._next_seq(), self.sender)
         return encode("batch", {**stored.batch.arrays(), "uses": uses}, meta, self._next_seq(), self.sender)
 
-    def _send_to_a_waiting_learner(self, stored: StoredBatch) -> Request | None:
-        """Offer the batch to the oldest request whose learner connection still exists (a learner that
-        reconnected, Lazy Pirate, left requests behind under an identity that is gone): the request it
-        went to, or None."""
+    def _send_to_a_waiting_learner(self, stored: StoredBatch, use: int) -> tuple[Request | None, bool]:
+        """Offer the batch's ``use``-th use to the oldest request whose learner connection still exists (a
+        learner that reconnected, Lazy Pirate, left requests behind under an identity that is gone): the
+        request it went to (None if none) and whether it went as a repeat of a batch that learner holds."""
         while self.waiting:
             request = self.waiting.popleft()
+            repeat = stored.batch_id in request.held
             try:
-                if send_message(self.router, [request.identity, *self._frames_for(stored, request)]):
-                    return request
+                if send_message(self.router, [request.identity, *self._frames_for(stored, use, repeat)]):
+                    return request, repeat
             except zmq.ZMQError as exc:
                 if exc.errno != zmq.EHOSTUNREACH:
                     raise
                 self.m_stale.inc()
-        return None
+        return None, False
 
     def _next_seq(self) -> int:
         self.seq += 1
