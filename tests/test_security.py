@@ -5,6 +5,7 @@ and tampered bytes that must not get through."""
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import select
 import socket
@@ -308,7 +309,8 @@ def test_the_authenticator_is_shared_per_context(keys_dir: Path, sockets: Socket
 
 # -- who may talk ------------------------------------------------------------------------------------
 def test_replay_takes_trajectories_only_from_allow_listed_keys(tmp_path: Path, keys_dir: Path,
-                                                               sockets: Sockets) -> None:
+                                                               sockets: Sockets,
+                                                               caplog: pytest.LogCaptureFixture) -> None:
     generate_keys(tmp_path / "other")
     actor = CurveKeys.load(keys_dir, client="actor")
     stranger = CurveKeys.load(tmp_path / "other", client="actor")
@@ -323,6 +325,11 @@ def test_replay_takes_trajectories_only_from_allow_listed_keys(tmp_path: Path, k
             send_message(push, encode("trajectory", trajectory_arrays(1.0), {"actor_id": 9, "episodes": []},
                                       seq, "intruder"))
         assert not replay.wait_received(1, timeout_s=2.0)
+        refusals = [r.getMessage() for r in caplog.records if "refused a CURVE client" in r.getMessage()]
+        stranger_key = stranger.client_public.decode()
+        # the stranger's key, named once however often it retried; the wrong-server client never got as far
+        assert len(refusals) == 1 and stranger_key in refusals[0] and "authorized_clients" in refusals[0]
+        assert all(r.levelno == logging.WARNING for r in caplog.records if "refused" in r.getMessage())
         push = sockets.make(zmq.PUSH, config, connect=endpoint, security=actor)
         assert send_message(push, encode("trajectory", trajectory_arrays(2.0), {"actor_id": 0, "episodes": []},
                                          1, "actor0"))

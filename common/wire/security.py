@@ -240,6 +240,27 @@ _authenticators: dict[int, _Shared] = {}
 _authenticators_lock = threading.Lock()
 
 
+class AllowList:
+    """The ZAP handler's CURVE check: a client may connect when its public key is one of the ``*.key``
+    files of ``directory`` (read once, at start). A refused key is logged as a warning naming the key and
+    the folder, once per key: libzmq retries a refused client at every reconnect interval."""
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        self.keys = frozenset(zmq.auth.load_certificates(str(directory)))
+        self.refused: set[bytes] = set()
+
+    def callback(self, domain: str, client_key: bytes) -> bool:
+        """pyzmq's credentials-provider hook: ``client_key`` is the client's public key in Z85."""
+        if client_key in self.keys:
+            return True
+        if client_key not in self.refused:
+            self.refused.add(client_key)
+            log.warning("refused a CURVE client whose public key %s is not in the allow-list %s",
+                        client_key.decode("ascii", "replace"), self.directory)
+        return False
+
+
 def start_authenticator(ctx: zmq.Context, keys: CurveKeys) -> ThreadAuthenticator:
     """The ZAP handler of ``ctx`` allowing only the keys in ``keys.authorized_dir``; start it before
     binding. One per context (ZAP has one inproc endpoint per context), shared and reference-counted
@@ -256,7 +277,7 @@ def start_authenticator(ctx: zmq.Context, keys: CurveKeys) -> ThreadAuthenticato
             return shared.authenticator
         authenticator = ThreadAuthenticator(ctx, log=logging.getLogger(f"{__name__}.zap"))
         authenticator.start()
-        authenticator.configure_curve(domain="*", location=str(keys.authorized_dir))
+        authenticator.configure_curve_callback(domain="*", credentials_provider=AllowList(keys.authorized_dir))
         _authenticators[id(ctx)] = _Shared(authenticator, keys.authorized_dir, 1)
         return authenticator
 
