@@ -4,6 +4,7 @@ and a checkpoint write that dies midway."""
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -37,8 +38,14 @@ def test_killed_processes_are_restarted_and_training_goes_on(tmp_path):
     # the learner resumed: its update count and weight version went on past the last checkpoint before
     # the kill, rather than starting again from 0
     learner = summary["processes"]["learner"]
-    assert len(learner["pids"]) >= 2 and summary["updates"] > 3
-    assert "resumed from" in (run_dir / "logs" / "learner.log").read_text()
+    assert len(learner["pids"]) >= 2
+    resumed = [(int(update), int(version)) for update, version in
+               re.findall(r"resumed from \S+: update (\d+), weight version (\d+)",
+                          (run_dir / "logs" / "learner.log").read_text())]
+    assert resumed, "the restarted learner did not resume from a checkpoint"
+    # checkpoints come every 3 updates, so a resumed learner starts at 3 or later, and went on from there
+    assert all(update >= 3 and version >= 1 for update, version in resumed), resumed
+    assert summary["updates"] > max(update for update, _ in resumed), (summary["updates"], resumed)
     assert summary["trajectory_batches_sent"] >= summary["trajectory_batches_received"] > 0
 
 
