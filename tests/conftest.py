@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from wire_helpers import Sockets
 
 
 @pytest.fixture
@@ -12,3 +13,11 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(threads)
+
+
+@pytest.fixture
+def sockets():
+    """A :class:`wire_helpers.Sockets` whose sockets and context are closed after the test."""
+    own = Sockets()
+    yield own
+    own.close()

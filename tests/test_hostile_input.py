@@ -18,6 +18,9 @@ import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from wire_helpers import TINY_ACTION_COMPONENTS as N_ACTION_COMPONENTS
+from wire_helpers import TINY_OBS_SHAPE as OBS_SHAPE
+from wire_helpers import trajectory_arrays
 
 from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.policy import ActorPolicy
@@ -28,20 +31,8 @@ from disastervc.services.coordinator.cluster import free_port
 from disastervc.services.coordinator.scrape import Samples, parse_samples, scrape_text, total
 
 pytestmark = pytest.mark.slow
-OBS_SHAPE = (2, 5, 15, 15)  # the tiny scene: 2 UVs, action dims (5, 8, 5)
 N_UVS, ACTION_DIMS = 2, (5, 8, 5)
-N_ACTION_COMPONENTS = N_UVS * 3
 HELD_BATCHES = 3
-
-
-def trajectory_arrays(reward: float, steps: int = 2, sequences: int = 1) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(int(reward * 1000) % 2**32)
-    return {"obs": rng.random((steps + 1, sequences, *OBS_SHAPE), dtype=np.float32),
-            "actions": rng.integers(0, 5, (steps, sequences, N_ACTION_COMPONENTS)).astype(np.int64),
-            "rewards": np.full((steps, sequences), reward, dtype=np.float32),
-            "behaviour_logp": np.full((steps, sequences), -3.0, dtype=np.float32),
-            "dones": np.zeros((steps, sequences), dtype=bool),
-            "weight_version": np.ones(sequences, dtype=np.int64)}
 
 
 class Seq:

@@ -19,6 +19,9 @@ import numpy as np
 import pytest
 import zmq
 from click.testing import CliRunner
+from wire_helpers import TINY_ACTION_COMPONENTS as N_ACTION_COMPONENTS
+from wire_helpers import TINY_OBS_SHAPE as OBS_SHAPE
+from wire_helpers import Sockets, trajectory_arrays
 
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.config.loader import ConfigError
@@ -34,27 +37,15 @@ from disastervc.common.wire.security import (
     start_authenticator,
     stop_authenticator,
 )
-from disastervc.common.wire.sockets import SocketConfig, make_socket, recv_message, send_message
+from disastervc.common.wire.sockets import SocketConfig, recv_message, send_message
 from disastervc.services.coordinator.cli import main as cluster_main
 from disastervc.services.coordinator.cluster import free_port
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 from disastervc.services.replay.cli import main as replay_main
 from disastervc.services.replay.service import ReplayService
 
-OBS_SHAPE = (2, 5, 15, 15)  # the tiny scene
-N_ACTION_COMPONENTS = 6  # 2 UVs x 3
 MARKER = "PLAINTEXT-MARKER-5d41402abc4b2a76"
 PATTERN = np.array([1234.5678, -8765.4321, 3.1415927, 2.7182817], dtype=np.float32)
-
-
-def trajectory_arrays(reward: float = 0.0, steps: int = 2, sequences: int = 1) -> dict[str, np.ndarray]:
-    rng = np.random.default_rng(int(abs(reward) * 1000) % 2**32)
-    return {"obs": rng.random((steps + 1, sequences, *OBS_SHAPE), dtype=np.float32),
-            "actions": rng.integers(0, 5, (steps, sequences, N_ACTION_COMPONENTS)).astype(np.int64),
-            "rewards": np.full((steps, sequences), reward, dtype=np.float32),
-            "behaviour_logp": np.full((steps, sequences), -3.0, dtype=np.float32),
-            "dones": np.zeros((steps, sequences), dtype=bool),
-            "weight_version": np.ones(sequences, dtype=np.int64)}
 
 
 def marked_trajectory(seq: int) -> list:
@@ -68,31 +59,6 @@ def marked_trajectory(seq: int) -> list:
 def keys_dir(tmp_path: Path) -> Path:
     generate_keys(tmp_path / "keys")
     return tmp_path / "keys"
-
-
-class Sockets:
-    """The test's own sockets, in a context of their own (as in another process), all closed at the end."""
-
-    def __init__(self) -> None:
-        self.context = zmq.Context()
-        self.opened: list[zmq.Socket] = []
-
-    def make(self, zmq_type: int, config: SocketConfig | None = None, **kwargs) -> zmq.Socket:
-        sock = make_socket(self.context, zmq_type, config or SocketConfig(), **kwargs)
-        self.opened.append(sock)
-        return sock
-
-    def close(self) -> None:
-        for sock in self.opened:
-            sock.close(linger=0)
-        self.context.term()
-
-
-@pytest.fixture
-def sockets():
-    own = Sockets()
-    yield own
-    own.close()
 
 
 def loopback_cluster(**values) -> ClusterConfig:

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 import zmq
+from wire_helpers import Sockets
 
 from disastervc.common.wire.protocol import Signer, decode, encode
 from disastervc.common.wire.schemas import trajectory_schema, weights_schema
@@ -29,31 +29,6 @@ pytestmark = pytest.mark.timeout(30)
 FAST = SocketConfig(recv_timeout_ms=500, send_timeout_ms=500, heartbeat_interval_s=0.05)
 
 
-class Sockets:
-    """Opens sockets with make_socket and closes every one at teardown (pyzmq warns on GC'd sockets)."""
-
-    def __init__(self) -> None:
-        self.ctx = zmq.Context()
-        self.opened: list[zmq.Socket] = []
-
-    def __call__(self, zmq_type: int, config: SocketConfig = FAST, **endpoints: Any) -> zmq.Socket:
-        sock = make_socket(self.ctx, zmq_type, config, **endpoints)
-        self.opened.append(sock)
-        return sock
-
-    def close(self) -> None:
-        for sock in self.opened:
-            sock.close(linger=0)
-        self.ctx.term()
-
-
-@pytest.fixture
-def sockets() -> Iterator[Sockets]:
-    opened = Sockets()
-    yield opened
-    opened.close()
-
-
 class FakeClock:
     def __init__(self) -> None:
         self.now = 100.0
@@ -71,8 +46,8 @@ def trajectory(B: int = 2, T: int = 3) -> dict[str, np.ndarray]:
 
 
 def push_pull(sockets: Sockets, endpoint: str, config: SocketConfig = FAST) -> tuple[zmq.Socket, zmq.Socket]:
-    pull = sockets(zmq.PULL, config, bind=endpoint)
-    push = sockets(zmq.PUSH, config, connect=bound_endpoint(pull))
+    pull = sockets.make(zmq.PULL, config, bind=endpoint)
+    push = sockets.make(zmq.PUSH, config, connect=bound_endpoint(pull))
     return push, pull
 
 
@@ -92,26 +67,26 @@ def test_make_socket_applies_every_option(sockets: Sockets) -> None:
     config = SocketConfig(send_hwm=7, recv_hwm=9, linger_ms=0, max_message_bytes=12345, recv_timeout_ms=321,
                           send_timeout_ms=654, reconnect_ivl_ms=50, reconnect_ivl_max_ms=800,
                           heartbeat_interval_s=0.5, heartbeat_liveness=4, zmtp_heartbeats=True)
-    sock = sockets(zmq.SUB, config, connect="tcp://127.0.0.1:1")
+    sock = sockets.make(zmq.SUB, config, connect="tcp://127.0.0.1:1")
     expected = {zmq.SNDHWM: 7, zmq.RCVHWM: 9, zmq.LINGER: 0, zmq.MAXMSGSIZE: 12345, zmq.RCVTIMEO: 321,
                 zmq.SNDTIMEO: 654, zmq.RECONNECT_IVL: 50, zmq.RECONNECT_IVL_MAX: 800,
                 zmq.HEARTBEAT_IVL: 500, zmq.HEARTBEAT_TIMEOUT: 2000}
     assert {option: sock.getsockopt(option) for option in expected} == expected
     # off by default (a libzmq 4.3.5 abort, see SocketConfig.zmtp_heartbeats), and off on request
-    plain = sockets(zmq.SUB, SocketConfig(), connect="tcp://127.0.0.1:1")
-    quiet = sockets(zmq.PULL, config, bind="tcp://127.0.0.1:*", zmtp_heartbeat=False)
+    plain = sockets.make(zmq.SUB, SocketConfig(), connect="tcp://127.0.0.1:1")
+    quiet = sockets.make(zmq.PULL, config, bind="tcp://127.0.0.1:*", zmtp_heartbeat=False)
     assert plain.getsockopt(zmq.HEARTBEAT_IVL) == 0 and quiet.getsockopt(zmq.HEARTBEAT_IVL) == 0
 
 
 def test_make_socket_needs_an_endpoint_and_closes_the_socket_when_bind_fails(sockets: Sockets) -> None:
     with pytest.raises(ValueError, match="bind= or connect="):
-        make_socket(sockets.ctx, zmq.PULL, FAST)
+        make_socket(sockets.context, zmq.PULL, FAST)
     with pytest.raises(ValueError, match="unsupported"):
-        make_socket(sockets.ctx, 12345, FAST, bind="inproc://x")
-    first = sockets(zmq.PULL, bind="tcp://127.0.0.1:*")
+        make_socket(sockets.context, 12345, FAST, bind="inproc://x")
+    first = sockets.make(zmq.PULL, FAST, bind="tcp://127.0.0.1:*")
     assert bound_endpoint(first).startswith("tcp://127.0.0.1:")
     with pytest.raises(zmq.ZMQError):  # address in use: the half-made socket must be closed, not leaked
-        make_socket(sockets.ctx, zmq.PULL, FAST, bind=bound_endpoint(first))
+        make_socket(sockets.context, zmq.PULL, FAST, bind=bound_endpoint(first))
 
 
 # --- messages over real sockets ------------------------------------------------------------------
@@ -189,7 +164,7 @@ def test_high_water_marks_bound_memory_over_tcp(sockets: Sockets) -> None:
 
 
 def test_sub_late_joiner_gets_the_republished_weights(sockets: Sockets) -> None:
-    pub = sockets(zmq.PUB, bind="tcp://127.0.0.1:*")
+    pub = sockets.make(zmq.PUB, FAST, bind="tcp://127.0.0.1:*")
     cache: LatestValueCache[dict[str, np.ndarray]] = LatestValueCache()
     timer = RepublishTimer(interval_s=0.05)
     seq = 0
@@ -197,7 +172,7 @@ def test_sub_late_joiner_gets_the_republished_weights(sockets: Sockets) -> None:
     cache.put(1, state)
     send_message(pub, encode("weights", state, {"version": 1}, seq, "learner"))  # nobody hears this
     timer.mark()
-    sub = sockets(zmq.SUB, connect=bound_endpoint(pub))
+    sub = sockets.make(zmq.SUB, FAST, connect=bound_endpoint(pub))
     assert recv_message(sub, timeout_ms=200) is None  # the slow joiner missed version 1
     received = None
     deadline = time.monotonic() + 5
