@@ -111,9 +111,9 @@ def test_text_figures_are_parsed_and_matched():
     assert len(text_figures("U")) == 5 and len(text_figures("P")) == 2
 
 
-def _fake_run(label: str, algo: str, setting: dict, xi: float) -> RunResult:
+def _fake_run(label: str, algo: str, setting: dict, xi: float, scene: str = "city-earthquake") -> RunResult:
     metrics = {name: {"mean": xi if name == "xi" else 0.5, "std": 0.01} for name in METRICS}
-    spec = RunSpec(experiment="pois", label=label, algo=algo, scene="x", setting=setting)
+    spec = RunSpec(experiment="pois", label=label, algo=algo, scene=scene, setting=setting)
     return RunResult(spec=spec, metrics=metrics, episodes=3, train=None, curves={}, eval_wall_s=0.0)
 
 
@@ -129,6 +129,18 @@ def test_sweep_report_fills_in_the_paper_where_the_setting_matches(tmp_path):
     kappa = next(row for row in report.splitlines() if row.startswith("| P=475, U=2, snr0=15 | kappa"))
     assert "0.840" in kappa and "0.500 ± 0.010" in kappa
     assert NOT_RUN not in report  # every quoted point is at a setting we ran
+
+
+def test_a_report_states_the_scenes_episode_length_where_the_preset_sets_none(tmp_path):
+    setting = {"P": 250, "U": 2, "snr0": 15.0}
+    for scene, slots in (("tiny", 60), ("city-earthquake", 400)):
+        result = ExperimentResult(experiment="main", preset=PAPER, command="dvc-experiment main",
+                                  started_utc="now", machine=machine_info("cpu"), wall_s=1.0,
+                                  runs=[_fake_run("Random", "random", setting, 0.1, scene=scene)])
+        report = render_report(result, [], tmp_path)
+        assert f"T = {slots} slots" in report
+        # the paper's P, U and snr0 on the tiny scene's 60 slots is not the paper's task
+        assert ("side by side for the layout, not for comparison" in report) == (slots != 400)
 
 
 # ---------------------------------------------------------------- the CLI's errors

@@ -17,6 +17,7 @@ from disastervc.common.experiments.reference import (
     text_figures,
 )
 from disastervc.common.experiments.runner import ExperimentResult, RunResult
+from disastervc.common.sim.scene import load_scene
 
 TITLES = {
     "main": "Main comparison of the six algorithms (section 6.3 at U = 2, P = 250, snr0 = 15 dB)",
@@ -45,7 +46,11 @@ def _paper(value: float | None, metric: str = "xi") -> str:
 
 
 def _episode_slots(result: ExperimentResult) -> int:
-    return result.preset.T or PAPER_T
+    """T of the runs: the preset's where it sets one, else the first run's scene's own."""
+    if result.preset.T is not None:
+        return result.preset.T
+    spec = result.runs[0].spec
+    return int(load_scene(spec.scene).sim_params(**spec.sim_params).T)
 
 
 def _header(result: ExperimentResult) -> list[str]:
