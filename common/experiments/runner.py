@@ -195,9 +195,10 @@ class ProgressLog:
         self.started = time.perf_counter()
         self.log = log
 
-    def starting(self, index: int, spec: RunSpec) -> None:
+    def starting(self, index: int, spec: RunSpec, queued: bool = False) -> None:
+        """``queued``: handed to a worker pool, which starts it when a worker is free."""
         what = "training + evaluating" if spec.learned else "evaluating"
-        self.log(f"[{index + 1}/{len(self.costs)}] {what} {spec.describe()}")
+        self.log(f"[{index + 1}/{len(self.costs)}] {'queued: ' if queued else ''}{what} {spec.describe()}")
 
     def finished(self, index: int, result: RunResult, run_s: float) -> None:
         self.done += 1
@@ -248,7 +249,7 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
                                  initargs=(threads,)) as pool:
             futures = {}
             for index, spec in enumerate(specs):
-                progress.starting(index, spec)
+                progress.starting(index, spec, queued=True)
                 # parallel trainers would draw interleaved bars: the run lines are the progress
                 futures[pool.submit(_timed_run, spec, preset, device, seed, False)] = index
             for future in as_completed(futures):
