@@ -40,7 +40,7 @@ def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
         ("bench_cluster.py", ["--actors", "1", "2", "4", "--env-steps", "1500" if quick else "15000",
                               "--output", str(HERE / "results_cluster.json")], py),
         # the same algorithm as APPO (IMPACT: no MHRA, no PC), 2 actors, and the race to a fixed xi
-        ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "30000",
+        ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "80000",
                               "--xi-target", str(XI_TARGET), "--xi-seconds", xi_seconds,
                               "--output", str(HERE / "results_cluster_impact.json")], py),
         ("profile_cluster.py", ["--seconds", "5" if quick else "20", "--warmup", "10" if quick else "20"], py),
