@@ -17,6 +17,7 @@ from disastervc.common.sim import DisasterSimEnv, load_scene
 from disastervc.common.sim.render import (
     KIND_COLOURS,
     UV_COLOURS,
+    _title,
     render_scene_png,
     render_trajectory_html,
     render_trajectory_png,
@@ -74,6 +75,13 @@ def test_trajectory_png_has_both_views_and_every_colour(tmp_path: Path) -> None:
     for colour in UV_COLOURS[:2]:
         assert _colour_pixels(left, colour, tolerance=0.1) > 50, colour
     assert np.unique((left[..., :3] * 255).astype(int).reshape(-1, 3), axis=0).shape[0] > 200
+
+
+def test_the_title_shows_a_small_xi_with_its_digits() -> None:
+    scene = load_scene("tiny")
+    title = _title(scene, "run", {"zeta": 0.388, "xi": 0.00271, "energy_kj": 2170.0})
+    assert "ξ 0.00271 Mbit/kJ" in title and "ζ collected 0.388" in title and "energy 2170 kJ" in title
+    assert "ξ 1.44 Mbit/kJ" in _title(scene, "run", {"xi": 1.44})
 
 
 def test_scene_png_draws_every_kind(tmp_path: Path) -> None:

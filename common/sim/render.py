@@ -33,7 +33,8 @@ MIN_Z_ASPECT = 0.35
 """The 3D views stretch height up to this fraction of the widest side: a 200 m tall, 1000 m wide
 workzone drawn to scale is too flat to see which PoIs sit on walls and roofs."""
 METRIC_LABELS = (("zeta", "ζ collected {:.3f}"), ("sigma", "σ lost {:.3f}"), ("kappa", "κ fairness {:.3f}"),
-                 ("xi", "ξ {:.2f} Mbit/kJ"), ("energy_kj", "energy {:.0f} kJ"))
+                 ("xi", "ξ {:.3g} Mbit/kJ"), ("energy_kj", "energy {:.0f} kJ"))
+"""Title parts; xi in significant digits, since a poor policy's 1e-3 would read 0.00 in fixed point."""
 
 
 def top_view_rgb(scene: Scene, trajectory_m: np.ndarray, poi_collected_mbit: np.ndarray,
