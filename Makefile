@@ -45,7 +45,7 @@ $(RLLIB_STAMP): pyproject.toml setup.py
 
 bench-rllib-env: $(RLLIB_STAMP)
 
-# About 25 minutes; writes bench/results.json and bench/RESULTS.md. Run it on an otherwise idle machine.
+# About 30 minutes; writes bench/results.json and bench/RESULTS.md. Run it on an otherwise idle machine.
 bench: install bench-rllib-env
 	$(BIN)/python bench/run_all.py
 

@@ -46,6 +46,12 @@ def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
         ("profile_cluster.py", ["--seconds", "5" if quick else "20", "--warmup", "10" if quick else "20"], py),
         ("bench_rllib.py", ["--seconds", "20" if quick else "120", "--xi-target", str(XI_TARGET),
                             "--xi-seconds", xi_seconds], RLLIB_PYTHON),
+        # a second round of both throughput runs, in the same order: this VM's speed drifts over minutes,
+        # and ours then APPO then ours then APPO puts each system in both halves of the comparison
+        ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "80000",
+                              "--output", str(HERE / "results_cluster_impact_2.json")], py),
+        ("bench_rllib.py", ["--seconds", "20" if quick else "120",
+                            "--output", str(HERE / "results_rllib_2.json")], RLLIB_PYTHON),
     ]
 
 
@@ -110,13 +116,18 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
                              ">= 1,000" if full else "-", act >= 1000 if full else None))
     impact, rllib = results.get("cluster_impact"), results.get("rllib")
     if impact:
-        ours = impact["runs"][0]["sampled_env_steps_per_s"]
-        theirs = rllib["throughput"]["sampled_env_steps_per_s"] if rllib else None
-        rows.append(_row("4 end to end", "IMPACT, 2 actors, city-earthquake: env steps/s learned from (steady)",
+        rounds = end_to_end_rounds(results)
+        ours, theirs = _mean_of(rounds, "ours"), _mean_of(rounds, "theirs")
+        rows.append(_row("4 end to end", "IMPACT, 2 actors, city-earthquake: env steps/s learned from (steady"
+                         + (f", mean of {len(rounds)} rounds)" if len(rounds) > 1 else ")"),
                          ours, theirs, "RLlib APPO, same env, network and batches", ">= 2 x RLlib",
                          ours >= 2 * theirs if theirs else None))
-        ours_t = impact["runs"][0]["trained_env_steps_per_s"]
-        theirs_t = rllib["throughput"]["trained_env_steps_per_s"] if rllib else None
+        if len(rounds) > 1:
+            for number, one in enumerate(rounds, 1):
+                rows.append(_row("4 end to end", f"round {number}: IMPACT env steps/s learned from", one["ours"],
+                                 one["theirs"], "RLlib APPO, run right after", "-", None))
+        ours_t = _mean_of(rounds, "ours_trained")
+        theirs_t = _mean_of(rounds, "theirs_trained")
         rows.append(_row("4 end to end", "IMPACT: learner transitions/s (every replayed use)", ours_t, theirs_t,
                          "RLlib APPO", "-", None))
         ours_xi, ours_cap = _time_to_xi(impact)
@@ -141,6 +152,31 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
                                      figures["overhead_share"], None, "-", "< 10%",
                                      figures["overhead_share"] < 0.10, unit="share"))
     return rows
+
+
+def end_to_end_rounds(results: dict[str, Any]) -> list[dict[str, float | None]]:
+    """Each round's steady throughput of ours (IMPACT, 2 actors) and of RLlib APPO run after it: round 1
+    from the parts ``cluster_impact`` and ``rllib``, round 2 from ``cluster_impact_2`` and ``rllib_2``
+    where that round ran."""
+    rounds = []
+    for suffix in ("", "_2"):
+        impact, rllib = results.get(f"cluster_impact{suffix}"), results.get(f"rllib{suffix}")
+        if not impact:
+            continue
+        run, throughput = impact["runs"][0], (rllib or {}).get("throughput")
+        rounds.append({"ours": run["sampled_env_steps_per_s"], "ours_trained": run["trained_env_steps_per_s"],
+                       "theirs": throughput["sampled_env_steps_per_s"] if throughput else None,
+                       "theirs_trained": throughput["trained_env_steps_per_s"] if throughput else None})
+    return rounds
+
+
+def _mean_of(rounds: list[dict[str, float | None]], key: str) -> float | None:
+    """Mean of ``key`` over the rounds; None unless every round has it (a mean over different rounds
+    for the two systems would compare different halves of the run)."""
+    values = [one[key] for one in rounds]
+    if not values or any(value is None for value in values):
+        return None
+    return float(np.mean(values))
 
 
 def step_cost_fit(batched_rates: dict[str, float]) -> tuple[float, float] | None:
@@ -255,7 +291,8 @@ def main() -> int:
 
 PARTS = {"sim": "results_sim.json", "transport": "results_transport.json", "learner": "results_learner.json",
          "cluster": "results_cluster.json", "cluster_impact": "results_cluster_impact.json",
-         "rllib": "results_rllib.json"}
+         "rllib": "results_rllib.json", "cluster_impact_2": "results_cluster_impact_2.json",
+         "rllib_2": "results_rllib_2.json"}
 
 
 def write_report(results: dict[str, Any]) -> None:

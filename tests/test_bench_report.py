@@ -39,6 +39,20 @@ def test_slower_or_unreached_is_a_miss_and_neither_reached_is_not_a_verdict():
     assert row(run_all.summary_rows(results(1.0, 2.0, ours_steps=300.0)), "learned from")["verdict"] == "MISS"
 
 
+def test_two_rounds_are_averaged_and_each_is_shown():
+    data = results(80.0, 90.0, ours_steps=800.0, rllib_steps=400.0)
+    data["cluster_impact_2"] = {"runs": [{"sampled_env_steps_per_s": 700.0, "trained_env_steps_per_s": 2000.0}]}
+    data["rllib_2"] = {"throughput": {"sampled_env_steps_per_s": 380.0, "trained_env_steps_per_s": 390.0}}
+    rows = run_all.summary_rows(data)
+    steps = row(rows, "learned from (steady")
+    assert steps["ours"] == 750.0 and steps["reference"] == 390.0 and steps["verdict"] == "MISS"  # 1.92x
+    assert "mean of 2 rounds" in steps["figure"]
+    assert [r["ratio"] for r in rows if r["figure"].startswith("round ")] == [2.0, 700.0 / 380.0]
+    assert row(rows, "transitions/s (every")["ours"] == 1450.0
+    del data["rllib_2"]  # APPO's second round missing: no mean over unequal halves
+    assert row(run_all.summary_rows(data), "learned from (steady")["reference"] is None
+
+
 def test_a_part_that_did_not_run_is_named():
     data = results(1.0, 2.0)
     data["parts"] = {"bench_rllib.py": -1, "bench_sim.py": 0}
