@@ -64,10 +64,9 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
         capture_output=True, text=True, timeout=240)
     assert result.returncode == 0, result.stderr[-3000:]
     assert f"run directory: {run_dir}" in result.stdout
-    evaluation = next(line for line in result.stdout.splitlines() if line.startswith("evaluation: "))
-    xi = json.loads((run_dir / "summary.json").read_text())["xi"]
-    assert f"xi {format_number(xi, 3)}," in evaluation  # a small xi shows its digits, not 0.000
     summary = json.loads((run_dir / "summary.json").read_text())
+    evaluation = next(line for line in result.stdout.splitlines() if line.startswith("evaluation: "))
+    assert f"xi {format_number(summary['xi'], 3)}," in evaluation  # a small xi shows its digits, not 0.000
     assert summary["env_steps"] >= 3600 and summary["episodes"] >= 3600 // 60 - 4  # 4 envs, T = 60
     assert summary["updates"] > 0 and summary["weight_version"] > 1
     for key in ("zeta", "sigma", "kappa"):
