@@ -3,7 +3,9 @@ and the resolved configuration from ``--config`` plus flags."""
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import signal
 import threading
 from dataclasses import dataclass
@@ -46,11 +48,18 @@ def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster
 
 
 class StopSignal:
-    """Set by SIGTERM or SIGINT; services poll ``is_set()`` in their loops and shut down cleanly."""
+    """Set by SIGTERM or SIGINT; services poll ``is_set()`` in their loops and shut down cleanly.
 
-    def __init__(self) -> None:
+    The one signal policy of every command: the first signal asks the loop to stop (a trainer then
+    checkpoints, evaluates and writes its summary with ``stopped_by``), and ``announce`` is printed at
+    once so the person knows what the pause is. With ``second_interrupts``, a second signal raises
+    KeyboardInterrupt, cutting short what the stop is still doing (such as the final evaluation)."""
+
+    def __init__(self, announce: str | None = None, second_interrupts: bool = False) -> None:
         self._event = threading.Event()
         self.signal_name: str | None = None
+        self.announce = announce
+        self.second_interrupts = second_interrupts
 
     def install(self) -> StopSignal:
         for number in (signal.SIGTERM, signal.SIGINT):
@@ -58,8 +67,14 @@ class StopSignal:
         return self
 
     def _handle(self, number: int, _frame: object) -> None:
-        self.signal_name = signal.Signals(number).name
+        name = signal.Signals(number).name
+        if self._event.is_set() and self.second_interrupts:
+            raise KeyboardInterrupt(name)
+        self.signal_name = name
         self._event.set()
+        if self.announce:
+            with contextlib.suppress(OSError):  # fd 2: the signal may arrive while sys.stderr is mid-write
+                os.write(2, f"\n{name}: {self.announce}\n".encode())
 
     def set(self) -> None:
         self._event.set()

@@ -23,8 +23,9 @@ class CheckpointError(ValueError):
 
 
 def save_checkpoint(folder: Path, updates: int, payload: dict[str, Any], keep: int = 3) -> Path:
-    """Write ``payload`` as ``folder/update-NNNNNNNNN.pth`` atomically, keep the newest ``keep`` files,
-    and point ``folder/latest.pth`` at it (a copy-free hard link where possible)."""
+    """Write ``payload`` as ``folder/update-NNNNNNNNN.pth`` atomically, point ``folder/latest.pth`` at it
+    (a copy-free hard link where possible) and keep the newest ``keep`` numbered files up to this one.
+    A file numbered above ``updates`` is not this run's, so cleanup leaves it alone."""
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / f"update-{updates:09d}.pth"
     document = {"format": CHECKPOINT_FORMAT, **payload}
@@ -38,7 +39,7 @@ def save_checkpoint(folder: Path, updates: int, payload: dict[str, Any], keep: i
     finally:
         temporary.unlink(missing_ok=True)
     _link_latest(folder, target)
-    for old in sorted(p for p in folder.iterdir() if _NAME.match(p.name))[:-keep]:
+    for old in sorted(p for p in folder.iterdir() if p.name <= target.name and _NAME.match(p.name))[:-keep]:
         old.unlink(missing_ok=True)
     return target
 
@@ -54,11 +55,10 @@ def _link_latest(folder: Path, target: Path) -> None:
 
 
 def latest_checkpoint(folder: Path) -> Path | None:
-    """The newest numbered checkpoint in ``folder``, or None."""
-    if not folder.is_dir():
-        return None
-    numbered = sorted(p for p in folder.iterdir() if _NAME.match(p.name))
-    return numbered[-1] if numbered else None
+    """``folder/latest.pth``, the checkpoint this run wrote last, or None. Not the highest-numbered
+    file: a folder that held an earlier, longer run would give that run's."""
+    latest = folder / "latest.pth"
+    return latest if latest.is_file() else None
 
 
 def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:

@@ -9,7 +9,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -31,6 +31,14 @@ from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
 log = logging.getLogger(__name__)
 
 
+class StopRequest(Protocol):
+    """Set when the run is asked to stop early (``disastervc.services.runtime.StopSignal``)."""
+
+    signal_name: str | None
+
+    def is_set(self) -> bool: ...
+
+
 @dataclass
 class TrainSummary:
     """What a finished run reports (also written as run_dir/summary.json)."""
@@ -42,10 +50,13 @@ class TrainSummary:
     wall_s: float
     evaluation: dict[str, float]
     training_episodes: dict[str, float]
+    stopped_by: str = "budget"
+    """"budget" when the env-step budget was reached, else the signal that stopped the run (SIGINT...)."""
 
     def to_dict(self) -> dict[str, Any]:
         return {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
-                "weight_version": self.weight_version, "wall_s": self.wall_s, **self.evaluation,
+                "weight_version": self.weight_version, "wall_s": self.wall_s, "stopped_by": self.stopped_by,
+                **self.evaluation,
                 "evaluation": self.evaluation, "training_episodes": self.training_episodes}
 
 
@@ -102,16 +113,18 @@ class SerialTrainer:
                    "scene": self.scene.name, "train_config": json.dumps(self.config.to_dict())}
         return save_checkpoint(self.run_dir / "checkpoints", self.learner.updates, payload)
 
-    def run(self) -> TrainSummary:
+    def run(self, stop: StopRequest | None = None) -> TrainSummary:
+        """Train to the budget or until ``stop`` is set; either way checkpoint, evaluate (a
+        KeyboardInterrupt during the evaluation skips it) and write summary.json."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
         (self.run_dir / "config.json").write_text(json.dumps(
             {"train": self.config.to_dict(), "algo": self.algo.to_dict(),
-             "sim": self.scene.sim_params(**self.config.sim_params).to_dict()}, indent=1) + "\n")
+             "sim": self.scene.sim_params(**self.config.sim_params).resolved_dict()}, indent=1) + "\n")
         started = time.perf_counter()
         last_checkpoint = self.learner.updates
         with ScalarWriter(self.run_dir / "tb") as scalars, Progress(
                 self.config.total_env_steps, initial=self.env_steps, enabled=self.show_progress) as progress:
-            while self.env_steps < self.config.total_env_steps:
+            while self.env_steps < self.config.total_env_steps and not (stop is not None and stop.is_set()):
                 stats = self.train_round()
                 scalars.add_many("learner", stats, self.env_steps)
                 scalars.add_many("episode", self.tracker.means(), self.env_steps)
@@ -119,13 +132,18 @@ class SerialTrainer:
                 if self.learner.updates - last_checkpoint >= self.config.checkpoint_every_updates:
                     self.checkpoint()
                     last_checkpoint = self.learner.updates
-            self.checkpoint()
-            evaluation = self._evaluate()
+            stopped_by = (stop.signal_name or "signal") if stop is not None and stop.is_set() else "budget"
+            log.info("%s at %d env steps: checkpoint %s", stopped_by, self.env_steps, self.checkpoint())
+            try:
+                evaluation = self._evaluate()
+            except KeyboardInterrupt:
+                log.warning("evaluation interrupted: summary.json has none")
+                evaluation = {}
             scalars.add_many("eval", evaluation, self.env_steps)
         summary = TrainSummary(env_steps=self.env_steps, updates=self.learner.updates,
                                episodes=self.tracker.episodes, weight_version=self.workers[0].policy.version,
                                wall_s=time.perf_counter() - started, evaluation=evaluation,
-                               training_episodes=self.tracker.means())
+                               training_episodes=self.tracker.means(), stopped_by=stopped_by)
         (self.run_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n")
         return summary
 

@@ -10,10 +10,13 @@ import click
 
 from disastervc.common.algos.config import ALGO_NAMES
 from disastervc.common.config.loader import ConfigError
+from disastervc.common.evaluation.report import format_number
 from disastervc.common.sim.scene import SceneError
 from disastervc.common.training.checkpoint import CheckpointError
+from disastervc.common.training.run_dir import RunDirError, claim_run_dir
 from disastervc.common.training.serial import SerialTrainer
 from disastervc.common.training.settings import parse_assignments, resolve_train_config
+from disastervc.services.runtime import StopSignal
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -30,7 +33,9 @@ from disastervc.common.training.settings import parse_assignments, resolve_train
 @click.option("--eval-episodes", type=click.IntRange(min=0), help="Greedy episodes scored at the end.")
 @click.option("--checkpoint-every", "checkpoint_every_updates", type=click.IntRange(min=1),
               help="Checkpoint every N learner updates.")
-@click.option("--resume", is_flag=True, default=None, help="Continue from the newest checkpoint in --run-dir.")
+@click.option("--resume", is_flag=True, default=None, help="Continue from checkpoints/latest.pth in --run-dir.")
+@click.option("--overwrite", is_flag=True,
+              help="Delete the previous run's files in --run-dir first (without it a non-empty --run-dir is refused).")
 @click.option("--no-pc", is_flag=True, help="Ablation: no pixel control.")
 @click.option("--no-mhra", is_flag=True, help="Ablation: no multi-head relational attention.")
 @click.option("--heads", type=click.IntRange(min=1), help="MHRA heads H.")
@@ -39,8 +44,12 @@ from disastervc.common.training.settings import parse_assignments, resolve_train
 @click.option("--param", "sim_set", multiple=True, metavar="KEY=VALUE", help="Any DisasterSim parameter.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def main(config_file: Path | None, no_pc: bool, no_mhra: bool, heads: int | None, b_K: int | None,
-         algo_set: tuple[str, ...], sim_set: tuple[str, ...], quiet: bool, **train_flags: object) -> None:
-    """Train ALGO on SCENE for TOTAL_ENV_STEPS, writing checkpoints and TensorBoard scalars to RUN_DIR."""
+         algo_set: tuple[str, ...], sim_set: tuple[str, ...], quiet: bool, overwrite: bool,
+         **train_flags: object) -> None:
+    """Train ALGO on SCENE for TOTAL_ENV_STEPS, writing checkpoints and TensorBoard scalars to RUN_DIR.
+
+    Ctrl-C or SIGTERM stops after the current round: it checkpoints, evaluates (a second Ctrl-C
+    skips that) and writes summary.json with "stopped_by", then exits with status 130."""
     logging.basicConfig(level=logging.INFO, format="%(asctime)s dvc-train[%(process)d] %(name)s: %(message)s")
     try:
         algo_flags = parse_assignments(algo_set, "--set")
@@ -50,19 +59,28 @@ def main(config_file: Path | None, no_pc: bool, no_mhra: bool, heads: int | None
         if no_mhra:
             algo_flags["use_mhra"] = False
         config = resolve_train_config(config_file, train_flags, algo_flags, parse_assignments(sim_set, "--param"))
-        trainer = SerialTrainer(config, show_progress=not quiet)
-    except (ConfigError, SceneError, CheckpointError, FileNotFoundError, ValueError) as exc:
-        raise click.ClickException(str(exc)) from None
+        claim_run_dir(Path(config.run_dir), config.resume, overwrite)
+    except (ConfigError, RunDirError) as exc:
+        raise click.UsageError(str(exc)) from None
     try:
-        summary = trainer.run()
-    except KeyboardInterrupt:
-        click.echo(f"interrupted: checkpoint {trainer.checkpoint()}", err=True)
-        sys.exit(130)
+        trainer = SerialTrainer(config, show_progress=not quiet)
+    except (SceneError, CheckpointError, FileNotFoundError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from None
+    stop = StopSignal(announce="stopping after this round: checkpoint, evaluation (Ctrl-C again skips it), "
+                               "summary.json", second_interrupts=True).install()
+    summary = trainer.run(stop)
     evaluation = summary.evaluation
     click.echo(f"run directory: {Path(config.run_dir).resolve()}")
     click.echo(f"env steps {summary.env_steps}, updates {summary.updates}, episodes {summary.episodes}, "
                f"weight version {summary.weight_version}, {summary.wall_s:.0f} s")
     if evaluation:
-        click.echo("evaluation: " + ", ".join(f"{k} {evaluation[k]:.3f}"
+        click.echo("evaluation: " + ", ".join(f"{k} {format_number(evaluation[k], 3)}"  # xi ~1e-4: not 0.000
                                                      for k in ("zeta", "sigma", "kappa", "xi", "energy_kj")))
+    if summary.stopped_by != "budget":
+        click.echo(f"stopped by {summary.stopped_by} before the budget of {config.total_env_steps} env steps; "
+                   f"--resume continues the run", err=True)
+        sys.exit(130)
 
+
+if __name__ == "__main__":
+    main()
