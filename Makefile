@@ -52,12 +52,13 @@ bench: install bench-rllib-env
 bench-quick: install bench-rllib-env
 	$(BIN)/python bench/run_all.py --quick
 
+# Each `make run` replaces the previous runs/main (--overwrite); copy that folder away to keep a run.
 run: install
-	$(BIN)/dvc-cluster up --actors 2 --scene city-earthquake --total-env-steps $(MAIN_STEPS) --run-dir runs/main
+	$(BIN)/dvc-cluster up --actors 2 --scene city-earthquake --total-env-steps $(MAIN_STEPS) --run-dir runs/main --overwrite
 
 # A bounded fault-injection run: kill -9 an actor, the learner and the replay in turn while training.
 chaos: install
-	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 40000 --run-dir runs/chaos --eval-episodes 1 \
+	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 40000 --run-dir runs/chaos --overwrite --eval-episodes 1 \
 		--warmup-s 15 --interval-s 15
 
 lint: install

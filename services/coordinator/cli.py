@@ -13,6 +13,7 @@ from disastervc.common.algos.config import ALGO_NAMES
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.telemetry.logging_setup import setup_logging
+from disastervc.common.training.run_dir import RunDirError, claim_run_dir
 from disastervc.common.wire.security import (
     AUTHORIZED_DIR_NAME,
     CLIENT_KEY_NAMES,
@@ -42,7 +43,11 @@ def cluster_options(command):  # noqa: ANN001, ANN201 - a click decorator
         click.option("--seed", type=click.IntRange(min=0)),
         click.option("--device", help="Learner device: cpu, cuda or cuda:N."),
         click.option("--eval-episodes", type=click.IntRange(min=0), help="Greedy episodes scored at the end."),
-        click.option("--resume", is_flag=True, default=None, help="The learner continues from its newest checkpoint."),
+        click.option("--resume", is_flag=True, default=None,
+                     help="The learner continues from checkpoints/latest.pth in --run-dir."),
+        click.option("--overwrite", is_flag=True,
+                     help="Delete the previous run's files in --run-dir first (without it a non-empty --run-dir "
+                          "is refused)."),
         click.option("--metrics-port", type=click.IntRange(min=0, max=65535), default=0,
                      help="The coordinator's own /metrics port (0: any free port)."),
         click.option("--fixed-endpoints", is_flag=True,
@@ -56,14 +61,27 @@ def cluster_options(command):  # noqa: ANN001, ANN201 - a click decorator
 
 def prepare_run(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool,
                 flags: dict[str, Any]) -> ClusterRun:
+    overwrite = bool(flags.pop("overwrite", False))
     settings = load_settings(config_file, flags, {})
     try:
         load_scene(settings.train.scene)
     except SceneError as exc:
         raise click.ClickException(str(exc)) from None
+    try:
+        claim_run_dir(Path(settings.train.run_dir), settings.train.resume, overwrite)
+    except RunDirError as exc:
+        raise click.UsageError(str(exc)) from None
     setup_logging("coordinator", Path(settings.train.run_dir) / "logs" / "coordinator.log")
     cluster = settings.cluster if fixed_endpoints else loopback_endpoints(settings.cluster)
     return ClusterRun(settings.train, cluster, metrics_port=metrics_port, show_progress=not quiet)
+
+
+def stopping_signal(run: ClusterRun) -> StopSignal:
+    """SIGINT / SIGTERM stop the run; the pause that follows is said at once (a second signal does not
+    cut it short: the processes must all be stopped)."""
+    return StopSignal(announce=f"stopping the actors, the learner and the replay (up to "
+                               f"{run.cluster.stop_timeout_s:g} s each), then evaluating the last checkpoint "
+                               f"and writing summary.json")
 
 
 def report_and_exit(result: RunResult) -> None:
@@ -77,7 +95,10 @@ def report_and_exit(result: RunResult) -> None:
     if summary["failed"]:
         click.echo(f"failed: {', '.join(summary['failed'])} (see {result.run_dir / 'logs'})", err=True)
         sys.exit(1)
-    sys.exit(130 if result.interrupted else 0)
+    if result.interrupted:
+        click.echo(f"stopped by {summary['stopped_by']} before the budget; --resume continues the run", err=True)
+        sys.exit(130)
+    sys.exit(0)
 
 
 @main.command()
@@ -86,7 +107,7 @@ def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet
     """Train with separate replay, learner and actor processes, on this host or on the [[cluster.hosts]] of
     the config (started over SSH)."""
     run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
-    report_and_exit(run.run(StopSignal().install()))
+    report_and_exit(run.run(stopping_signal(run).install()))
 
 
 @main.command()
@@ -102,7 +123,7 @@ def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, qu
     run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
     injector = FaultInjector(run.run_dir, targets=targets, warmup_s=warmup_s, interval_s=interval_s)
     injector.start()
-    result = run.run(StopSignal().install())
+    result = run.run(stopping_signal(run).install())
     injector.stop()
     report = chaos_report(injector.injections, result.summary)
     (result.run_dir / "chaos.md").write_text(report + "\n")

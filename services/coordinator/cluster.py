@@ -194,6 +194,8 @@ class ClusterRun:
             supervisor.stop(STOP_ORDER, self.cluster.stop_timeout_s)
             self.metrics.stop()
         summary = self._summary(supervisor, time.perf_counter() - started, failed)
+        # the same field as dvc-train's summary: "budget", the signal's name, or "failed"
+        summary["stopped_by"] = (stop.signal_name or "signal") if stop.is_set() else "failed" if failed else "budget"
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
         return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
 

@@ -1,0 +1,50 @@
+"""``dvc-cluster up`` as a person uses it: one run per run directory, and Ctrl-C that loses nothing."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+from polling import wait_for
+
+from disastervc.services.coordinator.cli import main
+
+
+def test_a_non_empty_run_dir_is_refused_before_anything_starts(tmp_path: Path):
+    (tmp_path / "summary.json").write_text("{}")
+    result = CliRunner().invoke(main, ["up", "--scene", "tiny", "--run-dir", str(tmp_path), "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert "is not empty (summary.json)" in result.output and "--overwrite" in result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]  # no logs/, no config.json
+
+
+def _updates(run_dir: Path) -> int:
+    timeline = run_dir / "timeline.jsonl"
+    lines = timeline.read_text().splitlines() if timeline.is_file() else []
+    return json.loads(lines[-1])["updates"] if lines else 0
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_every_process_evaluates_and_says_so(tmp_path: Path):
+    run_dir = tmp_path / "run"
+    process = subprocess.Popen(
+        [sys.executable, "-m", "disastervc.services.coordinator", "up", "--scene", "tiny", "--actors", "1",
+         "--total-env-steps", "100000000", "--run-dir", str(run_dir), "--eval-episodes", "1", "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: _updates(run_dir) > 0 or process.poll() is not None, 180, "the learner's first update")
+        process.send_signal(signal.SIGINT)
+        stdout, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130, stderr[-3000:]
+    assert "SIGINT: stopping the actors, the learner and the replay" in stderr
+    assert "stopped by SIGINT" in stderr and "evaluation: " in stdout
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["stopped_by"] == "SIGINT" and summary["updates"] > 0 and "zeta" in summary
+    assert all(entry["exit_codes"] == [0] for entry in summary["processes"].values())
