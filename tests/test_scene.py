@@ -75,6 +75,11 @@ def broken(path, value):
     (("obstacles", 0, "max_m"), [90, 150, 80], r"obstacles\[0\]: inverted"),
     (("params", "snr_threshold"), 3, r"unknown parameter 'snr_threshold'"),
     (("params", "T"), 0, r"params\.T must be at least 1"),
+    (("params", "service_radius_m"), -5.0, r"params\.service_radius_m must be a finite number of metres >= 0"),
+    (("params", "service_radius_m"), float("inf"), r"params\.service_radius_m must be a finite number"),
+    (("params", "service_radius_m"), float("nan"), r"params\.service_radius_m must be a finite number"),
+    (("params", "service_radius_m"), "far", r"params\.service_radius_m must be a finite number"),
+    (("params", "service_radius_m"), True, r"params\.service_radius_m must be a finite number"),
     (("format",), "disastervc-scene/2", r"format: expected 'disastervc-scene/1'"),
     (("uv_start_m", 1), [130, 120, 40], r"uv_start_m\[1\]: .* inside obstacles\[0\]"),
     (("workzone_m",), [1000, 1000], r"workzone_m: expected \[x, y, z\]"),
@@ -83,6 +88,14 @@ def broken(path, value):
 def test_validation_names_the_offending_field(path, value, message):
     with pytest.raises(SceneError, match=message):
         scene_from_dict(broken(path, value), source="scene.json")
+
+
+@pytest.mark.parametrize(("radius", "resolved"), [(None, 55.2586), (80, 80.0), (0.0, 0.0)])
+def test_the_service_radius_is_optional_and_resolves(radius, resolved):
+    scene = scene_from_dict(broken(("params", "service_radius_m"), radius), source="scene.json")
+    assert scene.sim_params().resolved_service_radius_m == pytest.approx(resolved, abs=1e-4)
+    assert scene.sim_params().resolved_dict()["service_radius_m"] == pytest.approx(resolved, abs=1e-4)
+    assert scene_from_dict(scene.to_dict()).params == scene.params  # null round-trips through a file
 
 
 def test_a_missing_file_or_bad_json_is_a_scene_error(tmp_path):

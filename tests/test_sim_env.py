@@ -8,7 +8,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import disastervc.common.sim as sim
-from disastervc.common.sim.observation import OBSTACLE_VALUE, UV_VALUE, cube_index
+from disastervc.common.sim.observation import OBSTACLE_VALUE, cube_index, decode_uv_cubes, uv_markers
 
 
 @pytest.mark.parametrize("scene", ["city-earthquake", "tiny"])
@@ -63,8 +63,9 @@ def test_observation_encodes_obstacles_uvs_energy_and_data():
     channel0 = obs[0].reshape(-1)
     channel1 = obs[1].reshape(-1)
     start_cell = cube_index(env.scene.uv_start_m[0], shape)
-    # both UVs start in the same free cube
-    assert channel0[start_cell] == pytest.approx(2 * UV_VALUE)
+    # both UVs start in the same free cube: their markers 1.0 and 0.5 add up, and each reads back
+    assert channel0[start_cell] == 1.5
+    assert decode_uv_cubes(channel0[start_cell], 2).tolist() == [True, True]
     # a cube inside the first building holds the obstacle value
     assert channel0[cube_index(np.array([70.0, 65.0, 30.0]), shape)] == OBSTACLE_VALUE
     # channel 1: full energy of both UVs at the start cube, plus any PoI data there
@@ -76,6 +77,31 @@ def test_observation_encodes_obstacles_uvs_energy_and_data():
     taken = info["collected_mbit"] / 10.0  # dropped data stays at the PoIs
     energy = info["uv_energy_remaining_kj"].sum() / env.params.e0_kj
     assert obs[1].sum() == pytest.approx(energy + env.scene.n_pois - taken, rel=1e-5)
+
+
+def test_swapping_two_uvs_changes_the_observation_and_each_marker_reads_back():
+    env = sim.DisasterSimEnv("tiny")
+    env.reset(seed=0)
+    core = env.core
+    first, second = np.array([110.0, 30.0, 30.0]), np.array([30.0, 210.0, 50.0])
+    shape = core.observation.shape_zxy
+    core.uv_position_m[0] = [first, second]
+    before = env._observe()
+    core.uv_position_m[0] = [second, first]
+    after = env._observe()
+    assert not np.array_equal(before, after)
+    for obs, (uv0, uv1) in ((before, (first, second)), (after, (second, first))):
+        present = decode_uv_cubes(obs[0].reshape(-1), 2)  # (cells, U)
+        assert np.flatnonzero(present[:, 0]).tolist() == [cube_index(uv0, shape)]
+        assert np.flatnonzero(present[:, 1]).tolist() == [cube_index(uv1, shape)]
+        assert obs[0].reshape(-1)[cube_index(uv1, shape)] == uv_markers(2)[1]
+
+
+def test_markers_stay_exact_beside_an_obstacle_for_23_uvs():
+    markers = uv_markers(23).astype(np.float32)
+    every_subset = np.float32(OBSTACLE_VALUE) + np.cumsum(markers, dtype=np.float32)
+    decoded = decode_uv_cubes(every_subset, 23)
+    assert np.array_equal(decoded, np.tril(np.ones((23, 23), dtype=bool)))
 
 
 def test_step_rejects_an_action_outside_the_space():

@@ -54,9 +54,75 @@ def test_hovering_over_a_poi_collects_at_the_hand_computed_rate():
     assert not terminated and not truncated
 
 
+FIRST_READING = {"service_radius_m": 1e4}  # beyond the workzone's diagonal: the nearest PoIs wherever they are
+
+
+def hand_los_range_m(snr0_db):
+    """Where a PoI straight below (90 degrees) reaches snr0: solve hand_snr_db(l, 90) = snr0 for l."""
+    excess_90 = 21.0 + (0.1 - 21.0) / (1 + 39.79 * math.exp(-0.43 * 90.0))
+    return C / (4 * math.pi * 2.4e9) * 10 ** ((20.0 + 70.0 - snr0_db - excess_90) / 20)
+
+
+@pytest.mark.parametrize(("snr0_db", "radius_m"), [(13.0, 69.57), (15.0, 55.26), (17.0, 43.89)])
+def test_the_default_radius_is_the_los_range_at_snr0(snr0_db, radius_m):
+    params = make_scene([((300, 300, 0), 10.0)], [(300, 300, 40)], snr0_db=snr0_db).sim_params()
+    assert params.service_radius_m is None
+    assert params.resolved_service_radius_m == pytest.approx(hand_los_range_m(snr0_db), rel=1e-12)
+    assert params.resolved_service_radius_m == pytest.approx(radius_m, abs=0.01)
+    assert hand_snr_db(params.resolved_service_radius_m, 90.0) == pytest.approx(snr0_db, abs=1e-9)
+
+
+def test_a_poi_50_m_below_is_collected_and_one_60_m_below_is_neither_collected_nor_dropped():
+    env = DisasterSimEnv(make_scene([((300, 300, 0), 1e5), ((600, 600, 0), 1e5)],
+                                    [(300, 300, 50), (600, 600, 60)]))
+    env.reset(seed=0)
+    *_, info = env.step(HOVER * 2)
+    assert info["uv_collected_mbit"][0] == pytest.approx(hand_rate_mbit_s(hand_snr_db(50.0, 90.0)) * 20.0,
+                                                         rel=1e-9)
+    assert info["uv_dropped_mbit"].tolist() == [0.0, 0.0]
+    assert info["uv_collected_mbit"][1] == 0.0  # 60 m > 55.3 m: outside the serviced set
+    assert env.core.poi_remaining_mbit[0, 1] == 1e5 and env.core.poi_dropped_mbit[0, 1] == 0.0
+
+
+def test_a_poi_30_m_away_at_the_uvs_height_is_in_range_and_dropped_for_its_low_elevation():
+    env = DisasterSimEnv(make_scene([((330, 300, 40), 1e5)], [(300, 300, 40)]))
+    env.reset(seed=0)
+    *_, info = env.step(HOVER)
+    snr = hand_snr_db(30.0, 0.0)  # elevation 0: the NLoS end of eq 2
+    assert snr < 15.0
+    assert info["collected_mbit"] == 0.0
+    assert info["dropped_mbit"] == pytest.approx(hand_rate_mbit_s(snr) * 20.0, rel=1e-9)
+
+
+def test_the_round_robin_share_divides_by_the_pois_in_range_only():
+    # two PoIs within the radius, one 45 m further out: each in-range PoI gets half the slot
+    pois = [((300, 300, 0), 1e5), ((310, 300, 0), 1e5), ((300, 360, 0), 1e5)]
+    env = DisasterSimEnv(make_scene(pois, [(305, 300, 30)]))
+    env.reset(seed=0)
+    *_, info = env.step(HOVER)
+    snr = hand_snr_db(math.hypot(5, 30), math.degrees(math.atan2(30, 5)))
+    assert math.dist((305, 300, 30), (300, 360, 0)) > hand_los_range_m(15.0)
+    assert info["collected_mbit"] == pytest.approx(2 * hand_rate_mbit_s(snr) * 10.0, rel=1e-9)
+    assert info["dropped_mbit"] == 0.0 and env.core.poi_remaining_mbit[0, 2] == 1e5
+
+
+def test_an_explicit_radius_replaces_the_los_range():
+    pois = [((300, 300, 0), 1e5)]
+    wide = DisasterSimEnv(make_scene(pois, [(300, 300, 60)], service_radius_m=61.0))
+    narrow = DisasterSimEnv(make_scene(pois, [(300, 300, 60)], service_radius_m=59.0))
+    for env in (wide, narrow):
+        env.reset(seed=0)
+    # 60 m below is past the LoS range: inside a 61 m radius its upload is dropped, outside 59 m ignored
+    wide_info, narrow_info = wide.step(HOVER)[-1], narrow.step(HOVER)[-1]
+    assert wide_info["collected_mbit"] == 0.0 and narrow_info["collected_mbit"] == 0.0
+    assert wide_info["dropped_mbit"] == pytest.approx(hand_rate_mbit_s(hand_snr_db(60.0, 90.0)) * 20.0,
+                                                      rel=1e-9)
+    assert narrow_info["dropped_mbit"] == 0.0
+
+
 def test_a_link_below_threshold_drops_what_it_would_have_sent():
-    # 400 m away, low elevation: far below 15 dB but the rate is not zero.
-    env = DisasterSimEnv(make_scene([((700, 300, 0), 1e5)], [(300, 300, 20)]))
+    # First reading: 400 m away, low elevation: far below 15 dB but the rate is not zero.
+    env = DisasterSimEnv(make_scene([((700, 300, 0), 1e5)], [(300, 300, 20)], **FIRST_READING))
     env.reset(seed=0)
     _, reward, *_, info = env.step(HOVER)
     distance = math.hypot(400, 20)
@@ -73,7 +139,7 @@ def test_a_link_below_threshold_drops_what_it_would_have_sent():
 
 
 def test_dropped_data_can_still_be_collected_from_closer():
-    env = DisasterSimEnv(make_scene([((700, 300, 0), 10.0)], [(600, 300, 20)]))
+    env = DisasterSimEnv(make_scene([((700, 300, 0), 10.0)], [(600, 300, 20)], **FIRST_READING))
     env.reset(seed=0)
     *_, info = env.step(HOVER)  # 100 m away at a low angle: everything it would send is lost
     assert info["dropped_mbit"] == pytest.approx(10.0) and info["collected_mbit"] == 0.0

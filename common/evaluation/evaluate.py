@@ -99,7 +99,7 @@ class EvalResult:
             summary = self.summary(name)
             out[name] = {"mean": summary.mean, "std": summary.std}
         out.update({"episodes": len(self.episodes), "algo": self.algo, "scene": self.scene, "seed": self.seed,
-                    "T": self.params.T, "params": self.params.to_dict(),
+                    "T": self.params.T, "params": self.params.resolved_dict(),
                     "per_episode": [episode.to_json_dict() for episode in self.episodes]})
         return out
 

@@ -57,7 +57,8 @@ def metrics_table(result: EvalResult) -> str:
         rows.append([METRIC_LABELS[name], format_number(summary.mean, digits),
                      format_number(summary.std, digits)])
     title = (f"{result.algo} on {result.scene}: {len(result.episodes)} episode(s) of T = {result.params.T} "
-             f"slots, seeds {result.seed}..{result.seed + len(result.episodes) - 1}")
+             f"slots, seeds {result.seed}..{result.seed + len(result.episodes) - 1}, serviced radius "
+             f"{result.params.resolved_service_radius_m:.1f} m")
     return title + "\n\n" + markdown_table(["metric", "mean", "std"], rows, align_right=[False, True, True])
 
 

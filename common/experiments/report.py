@@ -53,6 +53,13 @@ def _episode_slots(result: ExperimentResult) -> int:
     return int(load_scene(spec.scene).sim_params(**spec.sim_params).T)
 
 
+def _service_radii(result: ExperimentResult) -> str:
+    """The serviced-set radius in force over the runs (it follows snr0 unless a run sets it)."""
+    radii = sorted({round(load_scene(run.spec.scene).sim_params(**run.spec.sim_params).resolved_service_radius_m, 1)
+                    for run in result.runs})
+    return f"{radii[0]:g} m" if len(radii) == 1 else f"{radii[0]:g}-{radii[-1]:g} m over the runs"
+
+
 def _header(result: ExperimentResult) -> list[str]:
     preset, machine = result.preset, result.machine
     gpu = f", GPU {machine['gpu']}" if "gpu" in machine else ""
@@ -62,7 +69,7 @@ def _header(result: ExperimentResult) -> list[str]:
         f"- Command: `{result.command}`",
         f"- Preset: **{preset.name}** ({preset.description}); {preset.env_steps:,} env steps per training run, "
         f"{preset.eval_episodes} evaluation episodes per run, T = {_episode_slots(result)} slots, "
-        f"{preset.actors} actor(s), "
+        f"serviced radius {_service_radii(result)}, {preset.actors} actor(s), "
         f"algorithm overrides of every learned run: {overrides}",
         f"- Machine: {machine['cpu_count']} CPU(s), {machine['platform']}, Python {machine['python']}, "
         f"torch {machine['torch']}, device {machine['device']}{gpu}",

@@ -32,7 +32,7 @@ import numpy as np
 
 from disastervc.common.sim import physics
 from disastervc.common.sim.core import SimCore
-from disastervc.common.sim.params import SPEED_OF_LIGHT_MPS, SimParams
+from disastervc.common.sim.params import SimParams, los_range_at_snr0_m
 from disastervc.common.sim.scene import Scene
 
 HOVER_MOVE = 0
@@ -71,15 +71,9 @@ class FlightConfig:
 
 
 def collection_range_m(params: SimParams) -> float:
-    """Distance straight above a PoI (elevation 90 degrees) at which its snr falls to snr0 (eqs 2, 3).
-
-    Solves Psi_tx - 20 log10(4 pi f l / c) - excess(90) - Psi_n = snr0 for l.
-    """
-    excess_db = params.psi_nlos_db + (params.psi_los_db - params.psi_nlos_db) / (
-        1.0 + params.alpha1 * np.exp(-params.alpha2 * 90.0))
-    budget_db = params.ptx_dbm - params.noise_dbm - params.snr0_db - excess_db
-    distance_m = SPEED_OF_LIGHT_MPS / (4.0 * np.pi * params.freq_hz) * 10.0 ** (budget_db / 20.0)
-    return float(distance_m)
+    """Distance straight above a PoI (elevation 90 degrees) at which its snr falls to snr0 (eqs 2, 3):
+    :func:`~disastervc.common.sim.params.los_range_at_snr0_m`, the default serviced-set radius."""
+    return los_range_at_snr0_m(params)
 
 
 def hover_points_m(scene: Scene, hover_height_m: float) -> np.ndarray:
@@ -190,7 +184,9 @@ class TourFlight:
         poi_m = self.scene.poi_position_m[self._target]
         distance, elevation = physics.link_geometry(ends, poi_m)
         snr = physics.snr_db(distance, elevation, self.params)
-        in_range = allowed & (snr >= self.params.snr0_db + self.config.snr_margin_db)
+        offset_m = ends - poi_m
+        within = physics.in_service_range(np.einsum("ij,ij->i", offset_m, offset_m), self.params)
+        in_range = allowed & within & (snr >= self.params.snr0_db + self.config.snr_margin_db)
         if in_range.any():  # the cheapest move that collects this slot; among equals the best link
             costs = np.where(in_range, move_cost_kj(self.params, core.move_length_m), np.inf)
             return int(np.lexsort((-snr, costs))[0])

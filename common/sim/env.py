@@ -10,15 +10,17 @@ import numpy as np
 from gymnasium import spaces
 
 from disastervc.common.sim.core import EpisodeMetrics, SimCore, SlotResult
+from disastervc.common.sim.observation import channel_high
 from disastervc.common.sim.scene import Scene, load_scene
 
 DEFAULT_SCENE = "city-earthquake"
 
 
 def observation_space_for(core: SimCore) -> spaces.Box:
-    # channel 0 peaks at an obstacle cube holding every UV; channel 1 at every PoI and UV in one cube
-    high = float(max(0.5 + core.n_uvs, core.n_pois + core.n_uvs))
-    return spaces.Box(low=0.0, high=high, shape=core.observation.shape, dtype=np.float32)
+    """Per-channel bounds (:func:`~disastervc.common.sim.observation.channel_high`) over the grid."""
+    high = np.empty(core.observation.shape, dtype=np.float32)
+    high[0], high[1] = channel_high(core.scene)
+    return spaces.Box(low=np.zeros_like(high), high=high, dtype=np.float32)
 
 
 def action_space_for(core: SimCore) -> spaces.MultiDiscrete:
@@ -60,9 +62,15 @@ class DisasterSimEnv(gym.Env):
     ## Description
     U unmanned vehicles start in a workzone with obstacles (standing and collapsed buildings, ruins)
     and P PoIs holding data. Each of T slots of tau seconds a UV first moves in a straight line (tau_m =
-    l / speed), then collects for tau_c = tau - tau_m from its ``n_serviced`` nearest PoIs that still
-    hold data, round robin (eq 3), over the LoS/NLoS channel of eq 2. It spends beta1 kJ per metre and
-    beta2 kJ per second of collection (section 3.1.3) from an energy budget e0.
+    l / speed), then collects for tau_c = tau - tau_m from its serviced set P_t^u, round robin (eq 3),
+    over the LoS/NLoS channel of eq 2: the up to ``n_serviced`` nearest PoIs that still hold data and
+    lie within ``service_radius_m`` of it (3D distance; by default the LoS range at snr0, 55.3 m with
+    the paper's channel: see :func:`~disastervc.common.sim.params.los_range_at_snr0_m`), each for
+    tau_c / |P_t^u|. A link of the set below snr0 collects nothing and counts min(remaining, rate *
+    share) as dropped (the data stays at the PoI); a PoI beyond the radius is neither collected nor
+    dropped. It spends beta1 kJ per metre and beta2 kJ per second of collection (section 3.1.3) from an
+    energy budget e0. A radius at least the workzone's diagonal gives the first reading of the serviced
+    set (the nearest PoIs wherever they are), under which sigma is near 1 for every policy.
 
     ## Action space
     ``MultiDiscrete([n_polar, n_azimuth, n_distance] * U)``, UV-major: per UV a polar index (angle
@@ -72,9 +80,17 @@ class DisasterSimEnv(gym.Env):
 
     ## Observation space
     ``Box(0, high, (2, Z, X, Y), float32)``: 20 m cubes, (2, 10, 50, 50) for the 1000 x 1000 x 200 m
-    workzone. Channel 0: obstacles 0.5, plus 1.0 per UV in the cube. Channel 1: UV remaining energy /
-    e0 at the UV's cube, plus PoI remaining data / initial data, summed per cube. See
+    workzone. Channel 0: obstacles 2.0, plus the marker 2^-u of every UV u in the cube (UV 0 adds 1.0,
+    UV 1 0.5, UV 2 0.25, ...; markers of UVs sharing a cube add up and stay readable from the binary
+    digits, exactly in float32 for up to 23 UVs), so swapping two UVs changes the observation. Channel
+    1: UV remaining energy / e0 at the UV's cube, plus PoI remaining data / initial data, summed per
+    cube. ``high`` per channel from :func:`~disastervc.common.sim.observation.channel_high`. See
     :mod:`disastervc.common.sim.observation`.
+
+    The move table has ``n_polar * n_azimuth * n_distance`` rows (200 by default) but fewer distinct
+    moves (105 by default: every distance-0 row hovers and the straight-up and straight-down rows
+    repeat over the azimuths); :func:`~disastervc.common.sim.physics.canonical_moves` maps each row to
+    the first row with the same displacement, for policies that want to use it.
 
     ## Rewards
     Eq 9: r_t = (1/U sum_u d_t^u / e_t^u * (1 - d_t-^u / (d_t^u + d_t-^u))) * kappa_t - rho_t, with data
@@ -102,7 +118,9 @@ class DisasterSimEnv(gym.Env):
     :class:`~disastervc.common.sim.params.SimParams` and overrides the scene's ``params``.
 
     ## Version history
-    v0: the paper's model as specified in the project's DisasterSim issue.
+    v0: the paper's model as specified in the project's DisasterSim issue. Second reading (same id):
+    the serviced set is limited to ``service_radius_m`` (the LoS range at snr0 by default) and UVs
+    carry distinct markers in channel 0.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}

@@ -6,11 +6,19 @@ the paper's 50 x 50 x 10 cubes. Array layout is (channel, z, x, y):
 ========  ==========================================================================================
 channel   value in a cube
 ========  ==========================================================================================
-0 (S_1)   ``OBSTACLE_VALUE`` (0.5) if any obstacle overlaps the cube, plus ``UV_VALUE`` (1.0) for every
-          UV in it. So 0.5 = obstacle, 1.0 = one UV, 1.5 = a UV beside a wall, 2.0 = two UVs, ...
+0 (S_1)   ``OBSTACLE_VALUE`` (2.0) if any obstacle overlaps the cube, plus the marker 2^-u of every UV u
+          in it (:func:`uv_markers`): UV 0 adds 1.0, UV 1 0.5, UV 2 0.25, ... So 2.0 = obstacle, 1.0 =
+          UV 0, 0.5 = UV 1, 2.5 = UV 1 beside a wall, 1.5 = UVs 0 and 1 in one cube. The markers of UVs
+          sharing a cube add up; being distinct powers of two, each UV present can be read back from
+          the binary digits (:func:`decode_uv_cubes`), exactly in float32 for up to 23 UVs (the
+          obstacle bit and 23 markers fill the 24-bit significand). Swapping two UVs' positions
+          therefore changes the observation, so a policy can tell which marker is its own.
 1 (S_2)   each UV's remaining energy as a fraction of e0 at its cube, plus each PoI's remaining data as
           a fraction of its initial data, summed over the PoIs in the cube.
 ========  ==========================================================================================
+
+Version history: the first encoding wrote 0.5 for an obstacle and 1.0 for every UV alike, so swapping
+two UVs gave a bit-identical observation.
 """
 
 from __future__ import annotations
@@ -22,8 +30,29 @@ import numpy as np
 from disastervc.common.sim.scene import Scene
 
 CUBE_M = 20.0
-OBSTACLE_VALUE = 0.5
-UV_VALUE = 1.0
+OBSTACLE_VALUE = 2.0
+"""Channel 0 of a cube that an obstacle overlaps (above every sum of UV markers, which is < 2)."""
+
+
+def uv_markers(n_uvs: int) -> np.ndarray:
+    """(U,) float64: what UV u adds to channel 0 of its cube, 2^-u (1.0, 0.5, 0.25, ...)."""
+    return 2.0 ** -np.arange(n_uvs, dtype=np.float64)
+
+
+def channel_high(scene: Scene) -> tuple[float, float]:
+    """The largest value channels 0 and 1 can hold for ``scene``: an obstacle cube with every UV in it;
+    the cube with the most PoIs (each full) and every UV (each at full energy)."""
+    _, per_cube = np.unique(cube_index(scene.poi_position_m, grid_shape(scene.workzone_m)), return_counts=True)
+    most_pois = int(per_cube.max()) if per_cube.size else 0
+    return OBSTACLE_VALUE + float(uv_markers(scene.n_uvs).sum()), float(most_pois + scene.n_uvs)
+
+
+def decode_uv_cubes(channel0: np.ndarray, n_uvs: int) -> np.ndarray:
+    """(..., U) bool per cube of ``channel0`` (...): whether UV u is in it, read from the binary digits
+    of the markers (the inverse of the channel 0 encoding)."""
+    uv_part = np.mod(np.asarray(channel0, dtype=np.float64), OBSTACLE_VALUE)
+    digits = np.floor(uv_part[..., None] * 2.0 ** np.arange(n_uvs)) % 2.0
+    return digits.astype(bool)
 
 
 def grid_shape(workzone_m: np.ndarray) -> tuple[int, int, int]:
@@ -112,10 +141,10 @@ class ObservationWriter:
             out.reshape(n_envs, 2, self.cells)[:, 0] = self.static_channel0
             out.reshape(n_envs, 2, self.cells)[:, 1] = 0.0
         same = cubes[:, :, None] == cubes[:, None, :]  # (N, U, U): UVs sharing a cube
-        # channel 0: static part, plus UV_VALUE per UV in the cube (small multiples of 0.5: exact)
+        # channel 0: static part, plus the markers of the UVs in the cube (distinct powers of two: exact)
         if self._uv_cubes is not None:
             flat[self._uv_cubes + layout.channel0] = self.static_channel0[self._uv_cubes]
-        flat[cubes + layout.channel0] = self.static_channel0[cubes] + UV_VALUE * np.add.reduce(same, axis=-1)
+        flat[cubes + layout.channel0] = self.static_channel0[cubes] + same @ layout.markers
         # channel 1: one bincount over (PoI slots, one bin per UV cube without PoIs, an empty bin), fed
         # in the dense encoding's order (PoIs by index, then UVs by index), so the float sums are equal
         slot = self._cube_slot[cubes]
@@ -145,8 +174,9 @@ class ObservationWriter:
         flat[:, 0, :] = self.static_channel0
         uv_cells = cube_index(uv_position_m, self.shape_zxy)  # (N, U)
         env_rows = np.arange(n_envs)
+        markers = uv_markers(uv_cells.shape[1])
         for uv in range(uv_cells.shape[1]):  # one UV at a time, so UVs sharing a cube add up
-            flat[env_rows, 0, uv_cells[:, uv]] += UV_VALUE
+            flat[env_rows, 0, uv_cells[:, uv]] += markers[uv]
         env_offsets = env_rows[:, None] * self.cells
         poi_fraction = poi_remaining_mbit / self.poi_initial_mbit
         targets = np.concatenate([(self.poi_cells[None, :] + env_offsets).reshape(-1),
@@ -172,6 +202,7 @@ class _Layout:
     n_uvs: int
     n_slots: int  # M distinct PoI cubes
     n_bins: int  # N * (M + U + 1)
+    markers: np.ndarray  # (U,) uv_markers
     channel0: np.ndarray  # (N, 1) flat offset of each env's channel 0
     channel1: np.ndarray  # (N, 1) same for channel 1
     env_bins: np.ndarray  # (N, 1) first bin of each env
@@ -186,7 +217,8 @@ class _Layout:
         env = np.arange(n_envs)[:, None]
         width = n_slots + n_uvs + 1
         channel0 = env * (2 * writer.cells)
-        return cls(n_envs=n_envs, n_uvs=n_uvs, n_slots=n_slots, n_bins=n_envs * width, channel0=channel0,
+        return cls(n_envs=n_envs, n_uvs=n_uvs, n_slots=n_slots, n_bins=n_envs * width, markers=uv_markers(n_uvs),
+                   channel0=channel0,
                    channel1=channel0 + writer.cells, env_bins=env * width, empty_bins=env * width + width - 1,
                    poi_bins=(writer.poi_slot[None, :] + env * width).reshape(-1),
                    poi_targets=(writer.poi_cube_list[None, :] + channel0 + writer.cells).reshape(-1),

@@ -53,7 +53,15 @@ class SimParams:
     snr0_db: float = 15.0
     """SNR threshold of eq 3: a link below it delivers nothing and its data is dropped."""
     n_serviced: int = 10
-    """|P_t^u|: how many nearest PoIs still holding data a UV serves per slot, round robin."""
+    """|P_t^u|: at most how many nearest PoIs still holding data, within ``service_radius_m``, a UV
+    serves per slot, round robin."""
+    service_radius_m: float | None = None
+    """Only PoIs within this 3D distance of a UV (metres) are in its serviced set P_t^u. None (the
+    default) is the LoS range at snr0: the distance at which a PoI straight below the UV (elevation 90
+    degrees) has snr == snr0_db (:func:`los_range_at_snr0_m`, 55.3 m with the paper's channel), so it
+    follows snr0_db and every channel parameter. A PoI outside the radius is neither collected nor
+    dropped. Any radius at least the workzone's diagonal gives the first reading of the serviced set
+    (the n_serviced nearest PoIs wherever they are, e.g. ``service_radius_m=1e4``)."""
     l_max_m: float = 100.0
     """Longest move in one slot, m. 100 m takes a quarter of a slot at 20 m/s and is about twice the
     ~55 m range at which a link straight below a UV still reaches snr0 = 15 dB."""
@@ -83,8 +91,15 @@ class SimParams:
             if getattr(self, name) < 2:
                 raise ValueError(f"params.{name} must be at least 2 (linspace end points), "
                                  f"got {getattr(self, name)}")
+        radius = self.service_radius_m
+        if radius is not None and (isinstance(radius, bool) or not isinstance(radius, int | float)
+                                   or not math.isfinite(radius) or radius < 0):
+            raise ValueError(f"params.service_radius_m must be a finite number of metres >= 0 or null "
+                             f"(the LoS range at snr0), got {radius!r}")
         for f in fields(self):
             value = getattr(self, f.name)
+            if f.name == "service_radius_m":
+                continue
             if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
                 raise ValueError(f"params.{f.name} must be a finite number, got {value!r}")
         positive = ("tau_s", "speed_mps", "e0_kj", "freq_hz", "bandwidth_hz", "l_max_m")
@@ -98,6 +113,16 @@ class SimParams:
             raise ValueError(
                 f"params.l_max_m = {self.l_max_m} m takes {self.l_max_m / self.speed_mps:.1f} s at "
                 f"speed_mps = {self.speed_mps}, longer than the slot tau_s = {self.tau_s} s")
+
+    @property
+    def resolved_service_radius_m(self) -> float:
+        """The serviced-set radius in force: ``service_radius_m``, or the LoS range at snr0 if None."""
+        return los_range_at_snr0_m(self) if self.service_radius_m is None else float(self.service_radius_m)
+
+    def resolved_dict(self) -> dict[str, Any]:
+        """:meth:`to_dict` with ``service_radius_m`` replaced by the radius in force: what a run prints and
+        stores as its settings (loading it back gives the same physics)."""
+        return {**self.to_dict(), "service_radius_m": self.resolved_service_radius_m}
 
     @classmethod
     def field_names(cls) -> tuple[str, ...]:
@@ -125,6 +150,17 @@ def _coerce(values: dict[str, Any]) -> dict[str, Any]:
             value = float(value)
         out[name] = value
     return out
+
+
+def los_range_at_snr0_m(params: SimParams) -> float:
+    """The distance l at which a PoI straight below a UV (elevation 90 degrees) reaches snr0 (eqs 2-3):
+    snr0 = Psi_tx - 20 log10(4 pi f l / c) - L90 - Psi_n with L90 = psi_nlos + (psi_los - psi_nlos) /
+    (1 + alpha1 exp(-alpha2 90)), so l = c / (4 pi f) 10^((Psi_tx - Psi_n - snr0 - L90) / 20).
+    55.3 m with the paper's values (snr0 = 15 dB); 69.6 m at 13 dB, 43.9 m at 17 dB."""
+    excess_90_db = params.psi_nlos_db + (params.psi_los_db - params.psi_nlos_db) / (
+        1.0 + params.alpha1 * math.exp(-params.alpha2 * 90.0))
+    margin_db = params.ptx_dbm - params.noise_dbm - params.snr0_db - excess_90_db
+    return SPEED_OF_LIGHT_MPS / (4.0 * math.pi * params.freq_hz) * 10.0 ** (margin_db / 20.0)
 
 
 def check_param_names(values: dict[str, Any], where: str) -> None:

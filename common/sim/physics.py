@@ -33,6 +33,17 @@ def move_table(params: SimParams) -> tuple[np.ndarray, np.ndarray]:
     return displacement, dist.reshape(-1).copy()
 
 
+def canonical_moves(params: SimParams) -> np.ndarray:
+    """(A,) int64: for every row of :func:`move_table`, the first row with the same displacement.
+
+    With the defaults 200 rows hold 105 distinct moves: the 40 distance-0 rows all hover (row 0), and
+    at polar 0 and pi every azimuth gives the same vertical move, so 64 rows are 8 moves. A policy can
+    merge duplicate rows (e.g. sum their probabilities, or mask all but the canonical one)."""
+    displacement, _ = move_table(params)
+    _, first, inverse = np.unique(np.round(displacement, 6), axis=0, return_index=True, return_inverse=True)
+    return first[inverse.reshape(-1)].astype(np.int64)
+
+
 def segment_hits_boxes(start: np.ndarray, end: np.ndarray, box_min: np.ndarray,
                        box_max: np.ndarray) -> np.ndarray:
     """Whether each segment start->end passes strictly inside any of K open boxes (slab method).
@@ -161,6 +172,13 @@ def squared_distance_m2(uv_position_m: np.ndarray, poi_axes_m: np.ndarray) -> np
     return dx * dx + dy * dy + dz * dz
 
 
+def in_service_range(squared_m2: np.ndarray, params: SimParams) -> np.ndarray:
+    """Whether each UV-PoI pair (squared 3D distance) is within the serviced-set radius
+    (``params.resolved_service_radius_m``; the LoS range at snr0 by default)."""
+    radius_m = params.resolved_service_radius_m
+    return squared_m2 <= radius_m * radius_m
+
+
 def nearest_holding(squared_m2: np.ndarray, holding: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest PoIs (by ``squared_m2`` (..., P)) among those where ``holding`` (..., P).
 
@@ -206,8 +224,10 @@ def collect_one_uv(uv_position_m: np.ndarray, collect_s: np.ndarray, active: np.
                    dropped_mbit: np.ndarray, params: SimParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Eq 3 for one UV in each of N envs (the general, sequential path; see :func:`collect_all_uvs`).
 
-    The UV serves its ``n_serviced`` nearest PoIs that still hold data (fewer if fewer remain), each for
-    collect_s / count seconds. A link at or above snr0 delivers min(remaining, rate * share); a link
+    The UV serves its ``n_serviced`` nearest PoIs that still hold data and lie within the serviced-set
+    radius (``params.resolved_service_radius_m``, by default the LoS range at snr0; fewer if fewer
+    qualify), each for collect_s / count seconds, count being that set's actual size. A PoI beyond the
+    radius is neither collected nor dropped. A link at or above snr0 delivers min(remaining, rate * share); a link
     below it delivers nothing, and that same amount is counted as dropped (d_{t-} of eq 3, summed by
     eq 5) but stays at the PoI: a failed upload loses the transmission, not the PoI's data, which a
     later, better link can still collect. (Were dropped data removed, Table 1's zeta = 0.921 with
@@ -218,9 +238,9 @@ def collect_one_uv(uv_position_m: np.ndarray, collect_s: np.ndarray, active: np.
     ``collected_mbit`` and ``dropped_mbit`` (N, P) are updated in place. Returns this UV's collected
     and dropped Mbit in the slot (N,) and the number of PoIs it served (N,).
     """
-    holding = (remaining_mbit > 0.0) & active[:, None]
-    nearest, served = nearest_holding(squared_distance_m2(uv_position_m, poi_position_m.T), holding,
-                                      params.n_serviced)
+    squared_m2 = squared_distance_m2(uv_position_m, poi_position_m.T)
+    holding = in_service_range(squared_m2, params) & (remaining_mbit > 0.0) & active[:, None]
+    nearest, served = nearest_holding(squared_m2, holding, params.n_serviced)
     rows = np.arange(remaining_mbit.shape[0])[:, None]
     count = np.add.reduce(served, axis=1)
     available = remaining_mbit[rows, nearest]
@@ -263,9 +283,9 @@ def collect_all_uvs(uv_position_m: np.ndarray, collect_s: np.ndarray, active: np
     n_envs, n_pois = remaining_mbit.shape
     n_uvs = uv_position_m.shape[1]
     poi_axes_m = np.ascontiguousarray(poi_position_m.T) if poi_axes_m is None else poi_axes_m
-    holding = (remaining_mbit > 0.0)[:, None, :] & active[:, :, None]
-    nearest, served = nearest_holding(squared_distance_m2(uv_position_m, poi_axes_m), holding,
-                                      params.n_serviced)  # (N, U, k)
+    squared_m2 = squared_distance_m2(uv_position_m, poi_axes_m)
+    holding = in_service_range(squared_m2, params) & (remaining_mbit > 0.0)[:, None, :] & active[:, :, None]
+    nearest, served = nearest_holding(squared_m2, holding, params.n_serviced)  # (N, U, k)
     flat = nearest + (np.arange(n_envs) * n_pois)[:, None, None]
     available = remaining_mbit.reshape(-1)[flat]
     share_s = collect_s / np.maximum(np.add.reduce(served, axis=-1), 1)

@@ -84,8 +84,11 @@ def loopback_endpoints(cluster: ClusterConfig) -> ClusterConfig:
 def loadable_config(train: TrainConfig, cluster: ClusterConfig) -> dict[str, Any]:
     """The resolved settings in the config-file layout every service's --config reads."""
     values = train.to_dict()
+    # the serviced-set radius in force is written as a number (a run's settings show it resolved)
+    radius_m = load_scene(train.scene).sim_params(**train.sim_params).resolved_service_radius_m
     return {"train": {k: v for k, v in values.items() if k not in ("algo_overrides", "sim_params")},
-            "algo": train.algo_overrides, "sim": train.sim_params, "cluster": cluster.to_dict()}
+            "algo": train.algo_overrides, "sim": {**train.sim_params, "service_radius_m": radius_m},
+            "cluster": cluster.to_dict()}
 
 
 @dataclass
