@@ -4,17 +4,21 @@ and the resolved configuration from ``--config`` plus flags."""
 from __future__ import annotations
 
 import contextlib
+import errno
 import logging
 import os
+import re
 import signal
 import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import click
+import zmq
 
-from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.cluster.config import ClusterConfig, check_endpoint
 from disastervc.common.config.loader import ConfigError, load_config_file
 from disastervc.common.telemetry.logging_setup import setup_logging
 from disastervc.common.telemetry.metrics import MetricsRegistry
@@ -35,13 +39,26 @@ class ServiceSettings:
 
 def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster_flags: dict[str, Any]
                   ) -> ServiceSettings:
-    """``--config`` then flags (None = unset) into validated settings; errors become ClickException."""
+    """``--config`` then flags (None = unset) into validated settings. A bad [train] setting or flag is
+    a usage error (exit status 2); a [cluster] one, such as missing CURVE keys, a ClickException (1)."""
     try:
         document = load_config_file(config_file) if config_file else {}
         train = resolve_train_config(config_file, train_flags, {}, {})
+    except (ConfigError, ValueError, TypeError) as exc:
+        raise click.UsageError(str(exc)) from None
+    run_dir = Path(train.run_dir)
+    if run_dir.exists() and not run_dir.is_dir():
+        raise click.UsageError(f"--run-dir {run_dir} is a file, not a directory: give a folder path")
+    for name, address in cluster_flags.items():
+        if address is not None:
+            try:
+                check_endpoint(f"--{name}", address)
+            except ValueError as exc:
+                raise click.UsageError(str(exc)) from None
+    try:
         cluster_values = dict(document.get("cluster", {}))
         cluster_values.update({k: v for k, v in cluster_flags.items() if v is not None})
-        cluster = ClusterConfig.from_dict(cluster_values, where=f"{config_file or 'flags'}: cluster")
+        cluster = ClusterConfig.from_dict(cluster_values, where=f"{config_file}: [cluster]" if config_file else "flags")
     except (ConfigError, ValueError, TypeError) as exc:
         raise click.ClickException(str(exc)) from None
     return ServiceSettings(train=train, cluster=cluster)
@@ -93,6 +110,28 @@ def start_process(service: str, log_file: Path | None, metrics_port: int | None,
     log = logging.getLogger(f"disastervc.services.{service}")
     metrics = MetricsRegistry(service)
     if metrics_port is not None:
-        port = metrics.serve(metrics_port, host=metrics_host)
+        try:
+            port = metrics.serve(metrics_port, host=metrics_host)
+        except OSError as exc:
+            if exc.errno != errno.EADDRINUSE:
+                raise
+            raise click.ClickException(f"--metrics-port {metrics_port}: {metrics_host}:{metrics_port} is already in "
+                                       f"use: pick another port (0 picks a free one) or stop the process holding "
+                                       f"it") from None
         log.info("metrics on http://%s:%d/metrics", metrics_host, port)
     return log, metrics
+
+
+@contextlib.contextmanager
+def binding_endpoints() -> Iterator[None]:
+    """Around a service's construction: an endpoint another process already binds is a one-line
+    error naming it (ZeroMQ's own is a traceback ending in "Address already in use")."""
+    try:
+        yield
+    except zmq.ZMQError as exc:
+        if exc.errno != zmq.EADDRINUSE:
+            raise
+        address = re.search(r"addr='([^']*)'", str(exc))
+        where = address.group(1) if address else "an endpoint"
+        raise click.ClickException(f"{where} is already in use (another dvc-replay or dvc-learner?): stop the "
+                                   f"process holding it or give another port") from None

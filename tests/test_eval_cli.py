@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 from click.testing import CliRunner
 
 from disastervc.common.evaluation import POLICY_FACTORIES, register_policy
@@ -135,3 +136,22 @@ def test_parse_assignments_reads_json_values():
     assert parse_assignments(("a=1", "b=2.5", "c=true", "d=text", "e= spaced=x"), "--x") == {
         "a": 1, "b": 2.5, "c": True, "d": "text", "e": " spaced=x"}
     assert np.isclose(parse_assignments(("snr0_db=1e1",), "--param")["snr0_db"], 10.0)
+
+
+def test_output_paths_are_checked_before_any_episode_runs(tmp_path: Path):
+    missing = tmp_path / "no" / "such"
+    _assert_user_error(_invoke("--algo", "random", "--scene", "tiny", "--json", str(missing / "x.json")),
+                       "--json", f"folder {missing} does not exist", "create it first")
+    assert not missing.exists()
+    _assert_user_error(_invoke("--algo", "random", "--scene", "tiny", "--render", str(missing / "pics")),
+                       "--render", f"folder {missing} does not exist")
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    _assert_user_error(_invoke("--algo", "random", "--scene", "tiny", "--render", str(a_file)),
+                       "--render", "is a file")
+
+
+def test_cuda_without_cuda_fails_before_anything_starts(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    _assert_user_error(_invoke("--algo", "random", "--scene", "tiny", "--device", "cuda"),
+                       "--device cuda", "use --device cpu")

@@ -3,8 +3,15 @@
 from __future__ import annotations
 
 import json
+import re
+import signal
+import subprocess
+import sys
+import threading
 
+import pytest
 from click.testing import CliRunner
+from polling import wait_for
 
 from disastervc.common.training.checkpoint import latest_checkpoint
 from disastervc.common.training.config import TrainConfig
@@ -34,4 +41,57 @@ def test_dvc_eval_scores_a_trained_checkpoint(tmp_path):
     junk.write_bytes(b"not a checkpoint")
     bad = CliRunner().invoke(dvc_eval, ["--algo", "impala", "--checkpoint", str(junk), "--scene", "tiny",
                                         "--episodes", "1", "--no-progress"])
-    assert bad.exit_code != 0 and "cannot be read" in bad.output and "Traceback" not in bad.output
+    assert bad.exit_code != 0 and "not a checkpoint file" in bad.output and "Traceback" not in bad.output
+
+
+@pytest.fixture(scope="module")
+def tiny_checkpoint(tmp_path_factory):
+    run_dir = tmp_path_factory.mktemp("tiny") / "run"
+    SerialTrainer(TrainConfig(algo="impala", scene="tiny", total_env_steps=300, run_dir=str(run_dir),
+                              eval_episodes=0), show_progress=False).run()
+    return run_dir / "checkpoints" / "latest.pth"
+
+
+@pytest.mark.parametrize("args", [["--scene", "city-earthquake"], ["--scene", "tiny", "--param", "n_polar=3"]])
+def test_a_checkpoint_for_other_observations_or_actions_is_a_one_line_error(tiny_checkpoint, args):
+    result = CliRunner().invoke(dvc_eval, ["--algo", "impala", "--checkpoint", str(tiny_checkpoint), *args,
+                                           "--episodes", "1", "--no-progress"])
+    assert result.exit_code == 2, result.output
+    assert "scene 'tiny'" in result.output and "trained on observations" in result.output
+    assert "evaluate it on the scene and --param it was trained with" in result.output
+    assert "Traceback" not in result.output
+
+
+def test_a_text_file_as_checkpoint_says_what_to_pass(tmp_path):
+    text = tmp_path / "notes.pth"
+    text.write_text("hello")
+    result = CliRunner().invoke(dvc_eval, ["--algo", "impala", "--checkpoint", str(text), "--scene", "tiny"])
+    assert result.exit_code == 2 and "KeyError" not in result.output
+    assert "not a checkpoint file" in result.output and "checkpoints/latest.pth" in result.output
+
+
+@pytest.mark.parametrize("number", [signal.SIGINT, signal.SIGTERM])
+def test_a_signal_keeps_the_finished_episodes(tmp_path, number):
+    out = tmp_path / "partial.json"
+    seen: list[str] = []
+    with subprocess.Popen([sys.executable, "-m", "disastervc.services.evaluator.cli", "--algo", "random",
+                           "--scene", "tiny", "--episodes", "100000", "--json", str(out)],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as process:
+        reader = threading.Thread(target=lambda: seen.extend(iter(lambda: process.stderr.read(1), "")), daemon=True)
+        reader.start()
+        try:
+            # the progress bar counts finished episodes: wait for the first
+            wait_for(lambda: re.search(r"\b[1-9]\d*/100000", "".join(seen)) or process.poll() is not None, 120,
+                     "the first finished episode")
+            process.send_signal(number)
+            stdout = process.stdout.read()
+            process.wait(timeout=60)
+            reader.join(timeout=10)
+        finally:
+            process.kill()
+    stderr = "".join(seen)
+    assert process.returncode == 130, stderr[-2000:]
+    report = json.loads(out.read_text())
+    assert report["interrupted"] is True and report["episodes"] == len(report["per_episode"]) >= 1
+    assert f"interrupted: the {report['episodes']} of 100000 episodes that finished" in stderr
+    assert "| zeta" in stdout and "Traceback" not in stderr

@@ -23,6 +23,26 @@ from disastervc.common.wire.security import check_curve_settings
 from disastervc.common.wire.sockets import SocketConfig
 
 
+ENDPOINT_SCHEMES = ("tcp", "ipc", "inproc")
+
+
+def check_endpoint(name: str, address: object) -> None:
+    """ValueError naming ``name`` unless ``address`` is a ZeroMQ address the services can bind and
+    connect: tcp://HOST:PORT with PORT in 1..65535, ipc://PATH or inproc://NAME."""
+    example = "e.g. tcp://127.0.0.1:5555"
+    if not isinstance(address, str) or "://" not in address:
+        raise ValueError(f"{name} must be a ZeroMQ address ({example}), got {address!r}")
+    scheme, _, rest = address.partition("://")
+    if scheme not in ENDPOINT_SCHEMES:
+        raise ValueError(f"{name} = {address}: the scheme must be {', '.join(s + '://' for s in ENDPOINT_SCHEMES)}"
+                         f", not {scheme}:// ({example})")
+    if scheme != "tcp":
+        return
+    host, colon, port = rest.rpartition(":")
+    if not colon or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ValueError(f"{name} = {address}: a tcp address needs a host and a port from 1 to 65535 ({example})")
+
+
 @dataclass(frozen=True)
 class ClusterConfig:
     """How the services talk and how the coordinator supervises them."""
@@ -86,10 +106,7 @@ class ClusterConfig:
 
     def __post_init__(self) -> None:
         for name in ("trajectories", "batches", "weights"):
-            address = getattr(self, name)
-            if not isinstance(address, str) or "://" not in address:
-                raise ValueError(f"cluster.{name} must be a ZeroMQ address like tcp://127.0.0.1:5555, "
-                                 f"got {address!r}")
+            check_endpoint(f"cluster.{name}", getattr(self, name))
         check_curve_settings(self)
         check_hosts(self)  # hosts, ports, and CURVE on the endpoints a multi-host run really binds
         for name in ("republish_interval_s", "weights_wait_s", "restart_backoff_s", "stop_timeout_s",

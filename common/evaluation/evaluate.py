@@ -87,6 +87,12 @@ class EvalResult:
     seed: int
     params: SimParams
     episodes: list[EpisodeResult]
+    episodes_requested: int = 0
+    """How many were asked for; more than ``len(episodes)`` when the run was interrupted (0: as many)."""
+
+    @property
+    def interrupted(self) -> bool:
+        return self.episodes_requested > len(self.episodes)
 
     def summary(self, name: str) -> MetricSummary:
         if name not in METRIC_NAMES:
@@ -98,7 +104,8 @@ class EvalResult:
         for name in METRIC_NAMES:
             summary = self.summary(name)
             out[name] = {"mean": summary.mean, "std": summary.std}
-        out.update({"episodes": len(self.episodes), "algo": self.algo, "scene": self.scene, "seed": self.seed,
+        out.update({"episodes": len(self.episodes), "interrupted": self.interrupted,
+                    "algo": self.algo, "scene": self.scene, "seed": self.seed,
                     "T": self.params.T, "params": self.params.resolved_dict(),
                     "per_episode": [episode.to_json_dict() for episode in self.episodes]})
         return out
@@ -135,7 +142,8 @@ def evaluate(policy_factory: PolicyFactory, scene: str | Path | Scene, episodes:
     """Run ``episodes`` whole episodes of ``scene`` (T from the scene, or from ``params``).
 
     params: :class:`SimParams` overrides on top of the scene's. ``progress`` draws a tqdm bar on
-    stderr. ``keep_first_trajectory`` keeps episode 0's positions for rendering.
+    stderr. ``keep_first_trajectory`` keeps episode 0's positions for rendering. A KeyboardInterrupt
+    after the first episode ends the run with the episodes finished so far (``result.interrupted``).
     """
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
@@ -144,9 +152,15 @@ def evaluate(policy_factory: PolicyFactory, scene: str | Path | Scene, episodes:
     results = []
     bar = tqdm(range(episodes), desc=f"eval {algo} on {env.scene.name}", unit="episode", file=sys.stderr,
                disable=not progress, leave=False)
-    for i in bar:
-        results.append(run_episode(policy, env, seed + i, keep_trajectory=keep_first_trajectory and i == 0))
-        bar.set_postfix(xi=f"{np.mean([r.xi for r in results]):.4f}")
-    bar.close()
-    env.close()
-    return EvalResult(algo=algo, scene=env.scene.name, seed=seed, params=env.params, episodes=results)
+    try:
+        for i in bar:
+            results.append(run_episode(policy, env, seed + i, keep_trajectory=keep_first_trajectory and i == 0))
+            bar.set_postfix(xi=f"{np.mean([r.xi for r in results]):.4f}")
+    except KeyboardInterrupt:
+        if not results:
+            raise
+    finally:
+        bar.close()
+        env.close()
+    return EvalResult(algo=algo, scene=env.scene.name, seed=seed, params=env.params, episodes=results,
+                      episodes_requested=episodes)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import os
 import re
 import tempfile
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -65,6 +66,9 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
     """Load and check a checkpoint; any problem is a CheckpointError naming the file."""
     if not path.is_file():
         raise CheckpointError(f"checkpoint {path}: no such file")
+    if not zipfile.is_zipfile(path):  # torch.save's format; a text or other file fails inside torch oddly
+        raise CheckpointError(f"checkpoint {path}: not a checkpoint file; pass one a run wrote, "
+                              f"such as RUN_DIR/checkpoints/latest.pth")
     try:
         document = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for a corrupt or foreign file

@@ -25,19 +25,33 @@ from disastervc.common.training.checkpoint import CheckpointError, load_checkpoi
 
 
 class LearnedPolicy:
-    """A checkpoint's acting model behind the evaluation Policy protocol."""
+    """A checkpoint's acting model behind the evaluation Policy protocol. ``source`` names where it
+    came from in the error raised when the env's observations or actions are not the ones it learned."""
 
-    def __init__(self, policy: ActorPolicy, greedy: bool = False) -> None:
+    def __init__(self, policy: ActorPolicy, greedy: bool = False, source: str = "the policy") -> None:
         self.policy = policy
         self.greedy = greedy
+        self.source = source
         self.generator = torch.Generator().manual_seed(0)
+        self._fits_checked = False
 
     def reset(self, scene: Scene, params: Any, seed: int) -> None:
         self.generator.manual_seed(int(seed))
 
     def act(self, obs: np.ndarray, env: DisasterSimEnv) -> np.ndarray:
+        if not self._fits_checked:
+            self._check_fits(obs, env)
         actions, _ = self.policy.act(obs[None], self.generator, greedy=self.greedy)
         return actions[0]
+
+    def _check_fits(self, obs: np.ndarray, env: DisasterSimEnv) -> None:
+        trained = (self.policy.obs_shape, self.policy.action_dims * self.policy.n_uvs)
+        given = (tuple(obs.shape), tuple(int(n) for n in env.action_space.nvec))
+        if given != trained:
+            raise PolicyError(f"{self.source} was trained on observations {trained[0]} and actions {trained[1]}, "
+                              f"but scene {env.scene.name!r} with these --param gives {given[0]} and {given[1]}: "
+                              f"evaluate it on the scene and --param it was trained with")
+        self._fits_checked = True
 
 
 def load_learned_policy(algo: str, checkpoint: Path, device: str = "cpu", greedy: bool = False) -> LearnedPolicy:
@@ -50,7 +64,9 @@ def load_learned_policy(algo: str, checkpoint: Path, device: str = "cpu", greedy
     if trained != algo:
         raise PolicyError(f"checkpoint {checkpoint} was trained with {trained!r}, not {algo!r}")
     resolved = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
-    return LearnedPolicy(ActorPolicy.from_checkpoint(document["learner"], device=resolved), greedy=greedy)
+    scene = f" (scene {document['scene']!r})" if isinstance(document.get("scene"), str) else ""
+    return LearnedPolicy(ActorPolicy.from_checkpoint(document["learner"], device=resolved), greedy=greedy,
+                         source=f"checkpoint {checkpoint}{scene}")
 
 
 def _builder(algo: str):  # noqa: ANN202 - a PolicyBuilder

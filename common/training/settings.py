@@ -16,13 +16,16 @@ Flags given on the command line win over the file; a flag left unset keeps the f
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 from pathlib import Path
 from typing import Any
 
-from disastervc.common.algos.config import make_algo_config
-from disastervc.common.config.loader import ConfigError, load_config_file
-from disastervc.common.sim.params import check_param_names
+import torch
+
+from disastervc.common.algos.config import AlgoConfig, make_algo_config
+from disastervc.common.config.loader import ConfigError, build_dataclass, load_config_file
+from disastervc.common.sim.params import SimParams
 from disastervc.common.training.config import TrainConfig
 
 SECTIONS = ("train", "algo", "sim")
@@ -59,10 +62,59 @@ def resolve_train_config(config_file: Path | None, train_flags: dict[str, Any],
     bad = sorted(set(train) - valid)
     if bad:
         raise ConfigError(f"{where}: [train] unknown key {bad}; valid: {sorted(valid)}")
+    check_sim_names(document.get("sim", {}), f"{where}: [sim]")
+    check_sim_names(sim_flags, "--param")
     try:
-        check_param_names(sim_params, where=f"{where}: [sim]")
         config = TrainConfig(**train, algo_overrides=algo_overrides, sim_params=sim_params)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+    check_algo_values(config.algo, document.get("algo", {}), f"{where}: [algo]")
+    check_algo_values(config.algo, algo_flags, "--set")
+    try:
         make_algo_config(config.algo, **algo_overrides)  # fail now, not after the envs are built
     except (TypeError, ValueError) as exc:
         raise ConfigError(f"{where}: {exc}") from None
+    check_device(config.device)
     return config
+
+
+def check_sim_names(values: dict[str, Any], source: str) -> None:
+    """ConfigError naming ``source`` and the nearest known name for a parameter SimParams lacks."""
+    known = SimParams.field_names()
+    for name in sorted(set(values) - set(known)):
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean {close[0]}? " if close else ""
+        raise ConfigError(f"{source} {name}: no such simulator parameter; {hint}known: {', '.join(known)}")
+
+
+def check_algo_values(algo: str, overrides: dict[str, Any], source: str) -> None:
+    """ConfigError naming ``source`` for an unknown name or a value of the wrong type (``--set lr=abc``),
+    before AlgoConfig compares it with numbers."""
+    if not overrides:
+        return
+    known = sorted(f.name for f in dataclasses.fields(AlgoConfig) if f.name != "name")
+    for name in sorted(set(overrides) - set(known)):
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean {close[0]}? " if close else ""
+        raise ConfigError(f"{source} {name}: no such algorithm setting; {hint}known: {', '.join(known)}")
+    try:
+        build_dataclass(AlgoConfig, {**make_algo_config(algo).to_dict(), **overrides}, where="algo")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+
+
+def check_device(device: str) -> None:
+    """ConfigError unless torch can use ``device``: checked before anything starts, not when the
+    learner first moves a tensor (a CPU build of torch fails there with an AssertionError)."""
+    if device == "cpu":
+        return
+    if device != "cuda" and not device.removeprefix("cuda:").isdigit():
+        raise ConfigError(f"--device {device}: expected cpu, cuda or cuda:N (N a GPU index)")
+    if not torch.cuda.is_available():
+        why = "this torch is a CPU-only build" if torch.version.cuda is None else "no CUDA GPU is visible"
+        raise ConfigError(f"--device {device}: {why} (torch {torch.__version__}): use --device cpu, "
+                          f"or install a CUDA build of torch")
+    index = int(device.partition(":")[2] or 0)
+    if index >= torch.cuda.device_count():
+        raise ConfigError(f"--device {device}: this machine has {torch.cuda.device_count()} CUDA device(s), "
+                          f"cuda:0 to cuda:{torch.cuda.device_count() - 1}")

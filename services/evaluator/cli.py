@@ -10,12 +10,16 @@ Examples::
 from __future__ import annotations
 
 import json
+import os
+import signal
+import sys
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import click
 
+from disastervc.common.config.loader import ConfigError
 from disastervc.common.evaluation import (
     DEFAULT_EPISODES,
     POLICY_FACTORIES,
@@ -28,6 +32,7 @@ from disastervc.common.evaluation import (
 )
 from disastervc.common.sim.scene import Scene, SceneError, load_scene
 from disastervc.common.training.learned_policies import register_learned_policies
+from disastervc.common.training.settings import check_device
 
 
 def parse_assignments(pairs: tuple[str, ...], option: str) -> dict[str, Any]:
@@ -55,6 +60,25 @@ def _load_scene_and_params(scene_name: str, overrides: Mapping[str, Any]) -> Sce
     except (TypeError, ValueError) as exc:
         raise click.BadParameter(str(exc), param_hint="--param") from None
     return scene
+
+
+def _check_output_paths(json_path: Path | None, render_dir: Path | None) -> None:
+    """Before any episode runs: --json goes into an existing folder, --render into a folder that
+    exists or can be made in an existing one, both writable (not found out after the evaluation)."""
+    if json_path is not None:
+        folder = json_path.parent
+        if not folder.is_dir():
+            raise click.BadParameter(f"folder {folder} does not exist: create it first", param_hint="--json")
+        if not os.access(folder, os.W_OK):
+            raise click.BadParameter(f"folder {folder} is not writable", param_hint="--json")
+    if render_dir is not None:
+        if render_dir.exists() and not render_dir.is_dir():
+            raise click.BadParameter(f"{render_dir} is a file, not a folder", param_hint="--render")
+        folder = render_dir if render_dir.is_dir() else render_dir.parent
+        if not folder.is_dir():
+            raise click.BadParameter(f"folder {folder} does not exist: create it first", param_hint="--render")
+        if not os.access(folder, os.W_OK):
+            raise click.BadParameter(f"folder {folder} is not writable", param_hint="--render")
 
 
 def _render_first_episode(result: EvalResult, scene: Scene, folder: Path) -> list[Path]:
@@ -110,18 +134,35 @@ def main(algo: str, checkpoint: Path | None, scene_name: str, episodes: int, see
     overrides = parse_assignments(params, "--param")
     options = parse_assignments(policy_options, "--policy-option")
     scene = _load_scene_and_params(scene_name, overrides)
+    _check_output_paths(json_path, render_dir)
     try:
+        if device != "auto":
+            check_device(device)
         factory = make_policy_factory(algo, checkpoint=checkpoint, device=device, options=options)
-    except (PolicyError, ValueError, OSError) as exc:
+    except (ConfigError, PolicyError, ValueError, OSError) as exc:
         raise click.UsageError(str(exc)) from None
-    result = evaluate(factory, scene, episodes=episodes, seed=seed, params=overrides, progress=progress,
-                      algo=algo, keep_first_trajectory=render_dir is not None)
+    # SIGTERM, as Ctrl-C, ends the evaluation with the episodes that finished
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        result = evaluate(factory, scene, episodes=episodes, seed=seed, params=overrides, progress=progress,
+                          algo=algo, keep_first_trajectory=render_dir is not None)
+    except PolicyError as exc:
+        raise click.UsageError(str(exc)) from None
+    except KeyboardInterrupt:
+        click.echo("interrupted before the first episode finished: nothing to report", err=True)
+        sys.exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if result.interrupted:
+        click.echo(f"interrupted: the {len(result.episodes)} of {episodes} episodes that finished", err=True)
     click.echo(metrics_table(result))
     if json_path is not None:
         click.echo(f"\nwrote {write_json(result, json_path)}")
     if render_dir is not None:
         for path in _render_first_episode(result, scene, render_dir):
             click.echo(f"wrote {path}")
+    if result.interrupted:
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from disastervc.common.sim.scene import SceneError
 from disastervc.common.training.checkpoint import CheckpointError
 from disastervc.services.learner.service import LearnerService
 from disastervc.services.options import service_options, split_flags
-from disastervc.services.runtime import StopSignal, load_settings, start_process
+from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -31,7 +31,8 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     settings = load_settings(config_file, train_flags, cluster_flags)
     log, metrics = start_process("learner", log_file, metrics_port, settings.cluster.metrics_host)
     try:
-        service = LearnerService(settings.train, settings.cluster, metrics, synchronous=synchronous)
+        with binding_endpoints():
+            service = LearnerService(settings.train, settings.cluster, metrics, synchronous=synchronous)
     except (SceneError, CheckpointError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     service.run(StopSignal().install())

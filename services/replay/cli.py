@@ -13,7 +13,7 @@ from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.services.options import service_options, split_flags
 from disastervc.services.replay.service import ReplayService
-from disastervc.services.runtime import StopSignal, load_settings, start_process
+from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -27,10 +27,11 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     settings = load_settings(config_file, train_flags, cluster_flags)
     log, metrics = start_process("replay", log_file, metrics_port, settings.cluster.metrics_host)
     try:
-        algo = make_algo_config(settings.train.algo, **settings.train.algo_overrides)
-        probe = BatchedDisasterSim(load_scene(settings.train.scene), n_envs=1, **settings.train.sim_params)
-        service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
-                                probe.n_uvs * 3, metrics, action_dims=probe.action_dims)
+        with binding_endpoints():
+            algo = make_algo_config(settings.train.algo, **settings.train.algo_overrides)
+            probe = BatchedDisasterSim(load_scene(settings.train.scene), n_envs=1, **settings.train.sim_params)
+            service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
+                                    probe.n_uvs * 3, metrics, action_dims=probe.action_dims)
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     service.run(StopSignal().install())
