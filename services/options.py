@@ -13,6 +13,8 @@ from disastervc.common.algos.config import ALGO_NAMES
 TRAIN_KEYS = ("algo", "scene", "run_dir", "seed", "device", "envs_per_actor", "checkpoint_every_updates",
               "resume", "total_env_steps")
 CLUSTER_KEYS = ("trajectories", "batches", "weights")
+EVAL_EPISODES_HELP = ("Episodes scored at the end (default 3; 0: none), actions sampled from the trained policy "
+                      "with a fixed seed, as dvc-eval does.")
 
 
 def service_options(command: Callable[..., Any]) -> Callable[..., Any]:

@@ -23,6 +23,7 @@ from disastervc.common.wire.security import (
 )
 from disastervc.services.coordinator.chaos import DEFAULT_TARGETS, FaultInjector, chaos_report
 from disastervc.services.coordinator.cluster import ClusterRun, RunResult, loopback_endpoints
+from disastervc.services.options import EVAL_EPISODES_HELP
 from disastervc.services.runtime import StopSignal, load_settings
 
 
@@ -42,7 +43,7 @@ def cluster_options(command):  # noqa: ANN001, ANN201 - a click decorator
         click.option("--run-dir", help="Run directory (default runs/train)."),
         click.option("--seed", type=click.IntRange(min=0)),
         click.option("--device", help="Learner device: cpu, cuda or cuda:N."),
-        click.option("--eval-episodes", type=click.IntRange(min=0), help="Greedy episodes scored at the end."),
+        click.option("--eval-episodes", type=click.IntRange(min=0), help=EVAL_EPISODES_HELP),
         click.option("--resume", is_flag=True, default=None,
                      help="The learner continues from checkpoints/latest.pth in --run-dir."),
         click.option("--overwrite", is_flag=True,

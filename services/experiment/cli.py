@@ -64,7 +64,8 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("experiment", type=click.Choice(EXPERIMENTS))
 @click.option("--preset", "preset_name", type=click.Choice(tuple(PRESETS)), default="smoke", show_default=True,
-              help="Scale: smoke (minutes, CI), cpu (hours on a 2-core CPU), paper (the paper's; GPU).")
+              help="Scale: smoke (minutes, CI), cpu (150k env steps per run: main or ablation about half an hour "
+                   "on 2 cores with --jobs 2, see docs/results), paper (the paper's; GPU).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (default experiments/EXPERIMENT-PRESET).")
 @click.option("--device", default="cpu", show_default=True, help="Learner and evaluation device: cpu, cuda, cuda:N.")

@@ -16,6 +16,7 @@ from disastervc.common.training.checkpoint import CheckpointError
 from disastervc.common.training.run_dir import RunDirError, claim_run_dir
 from disastervc.common.training.serial import SerialTrainer
 from disastervc.common.training.settings import parse_assignments, resolve_train_config
+from disastervc.services.options import EVAL_EPISODES_HELP
 from disastervc.services.runtime import StopSignal
 
 
@@ -30,7 +31,7 @@ from disastervc.services.runtime import StopSignal
 @click.option("--device", help="Learner device: cpu, cuda or cuda:N.")
 @click.option("--actors", type=click.IntRange(min=1), help="Rollout workers (default 2).")
 @click.option("--envs-per-actor", type=click.IntRange(min=0), help="Envs per worker (0: one batch's worth).")
-@click.option("--eval-episodes", type=click.IntRange(min=0), help="Greedy episodes scored at the end.")
+@click.option("--eval-episodes", type=click.IntRange(min=0), help=EVAL_EPISODES_HELP)
 @click.option("--checkpoint-every", "checkpoint_every_updates", type=click.IntRange(min=1),
               help="Checkpoint every N learner updates.")
 @click.option("--resume", is_flag=True, default=None, help="Continue from checkpoints/latest.pth in --run-dir.")
