@@ -211,18 +211,16 @@ def test_checkpoint_of_another_algorithm_is_refused(tiny_envs):
         other.load_state_dict(learner.state_dict())
 
 
-def test_format_1_checkpoints_load_only_without_mhra(tiny_envs):
+def test_checkpoints_of_the_first_observation_encoding_are_refused(tiny_envs):
     envs, _ = tiny_envs
-    with_mhra, _ = make_learner("drl-disastervc", {}, envs)
-    old = {**with_mhra.state_dict(), "format": 1}
-    with pytest.raises(ValueError, match="earlier MHRA"):
-        make_learner("drl-disastervc", {}, envs)[0].load_state_dict(old)
-    with pytest.raises(ValueError, match="earlier MHRA"):
-        ActorPolicy.from_checkpoint(old)
     plain, _ = make_learner("impact", {}, envs)
-    old_plain = {**plain.state_dict(), "format": 1}
-    make_learner("impact", {}, envs)[0].load_state_dict(old_plain)  # the same network then and now
-    assert ActorPolicy.from_checkpoint(old_plain).version == plain.weight_version
+    for old_format in (1, 2):
+        old = {**plain.state_dict(), "format": old_format}
+        with pytest.raises(ValueError, match="first observation encoding"):
+            make_learner("impact", {}, envs)[0].load_state_dict(old)
+        with pytest.raises(ValueError, match="first observation encoding"):
+            ActorPolicy.from_checkpoint(old)
+    assert ActorPolicy.from_checkpoint(plain.state_dict()).version == plain.weight_version
     with pytest.raises(ValueError, match="format 7"):
         ActorPolicy.from_checkpoint({**plain.state_dict(), "format": 7})
 

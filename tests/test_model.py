@@ -18,7 +18,7 @@ DIMS = (5, 8, 5)
 @pytest.mark.parametrize(("use_mhra", "use_pc"), [(True, True), (False, False), (True, False), (False, True)])
 def test_output_shapes(obs_shape, use_mhra, use_pc):
     torch.manual_seed(0)
-    config = make_algo_config("drl-disastervc", use_mhra=use_mhra, use_pc=use_pc)
+    config = make_algo_config("drl-disastervc", use_mhra=use_mhra, use_pc=use_pc, architecture="paper")
     net = build_model(obs_shape, 2, DIMS, config)
     out = net(torch.rand(3, *obs_shape))
     assert out.logits.shape == (3, 2, sum(DIMS))
@@ -34,14 +34,32 @@ def test_output_shapes(obs_shape, use_mhra, use_pc):
     assert net(torch.rand(3, *obs_shape), compute_pc=False).pc_q is None
 
 
+@pytest.mark.parametrize("obs_shape", [(2, 10, 50, 50), (2, 5, 15, 15), (2, 3, 7, 9)])
+@pytest.mark.parametrize(("use_mhra", "use_pc"), [(True, True), (False, False), (True, False), (False, True)])
+def test_ego_output_shapes(obs_shape, use_mhra, use_pc):
+    torch.manual_seed(0)
+    config = make_algo_config("drl-disastervc", use_mhra=use_mhra, use_pc=use_pc)
+    net = build_model(obs_shape, 2, DIMS, config)
+    obs = torch.zeros(3, *obs_shape)
+    obs[:, 0, 0, 0, 0], obs[:, 0, -1, -1, -1] = 1.0, 0.5  # UV 0 and UV 1 in opposite corners
+    out = net(obs)
+    assert out.logits.shape == (3, 2, math.prod(DIMS))
+    assert out.value.shape == (3,) and out.hidden.shape == (3, config.fc_width)
+    if use_pc:
+        assert out.pc_q.shape == (3, 2, math.prod(DIMS), *net.pc_grid_shape)
+    else:
+        assert out.pc_q is None
+    assert (net.local.mhra is not None) == use_mhra and (net.globe.mhra is not None) == use_mhra
+
+
 def test_default_scene_attends_over_a_coarse_grid():
-    net = build_model((2, 10, 50, 50), 2, DIMS, make_algo_config("drl-disastervc"))
+    net = build_model((2, 10, 50, 50), 2, DIMS, make_algo_config("drl-disastervc", architecture="paper"))
     assert net.pc_cell_shape == (2, 10, 10) and net.pc_grid_shape == (5, 5, 5)
     assert net.coarse_grid_shape == (3, 3, 3)
 
 
 def test_wrong_observation_shape_is_rejected():
-    net = build_model((2, 5, 15, 15), 2, DIMS, make_algo_config("impala"))
+    net = build_model((2, 5, 15, 15), 2, DIMS, make_algo_config("impala", architecture="paper"))
     with pytest.raises(ValueError, match="expected observations"):
         net(torch.zeros(1, 2, 10, 50, 50))
 
@@ -126,7 +144,7 @@ def test_permuting_cubes_with_their_coordinates_permutes_the_mhra_output():
 
 def test_pixel_control_shortcuts_agree_with_the_full_q():
     torch.manual_seed(4)
-    net = build_model((2, 5, 15, 15), 2, DIMS, make_algo_config("drl-disastervc"))
+    net = build_model((2, 5, 15, 15), 2, DIMS, make_algo_config("drl-disastervc", architecture="paper"))
     out = net(torch.rand(4, 2, 5, 15, 15))
     head = net.pixel_control
     moves = torch.randint(0, math.prod(DIMS), (4, 2))
@@ -140,7 +158,8 @@ def test_pixel_control_shortcuts_agree_with_the_full_q():
         4, 2, *net.pc_grid_shape), rtol=1e-5, atol=1e-5)
 
 
-def test_more_heads_mean_more_parameters():
+@pytest.mark.parametrize("arch", ["paper", "ego"])
+def test_more_heads_mean_more_parameters(arch):
     counts = [sum(p.numel() for p in build_model((2, 5, 15, 15), 2, DIMS, make_algo_config(
-        "drl-disastervc", heads=h)).parameters()) for h in (1, 4, 16)]
+        "drl-disastervc", heads=h, architecture=arch)).parameters()) for h in (1, 4, 16)]
     assert counts[0] < counts[1] < counts[2]

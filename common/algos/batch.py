@@ -29,7 +29,8 @@ class TrajectoryBatch:
     actions: np.ndarray
     """int64 (T, B, U * 3): per UV (polar, azimuth, distance) indices, UV-major (the env's layout)."""
     rewards: np.ndarray
-    """float32 (T, B): the raw env reward r_t of eq 9 received after actions[t]."""
+    """float32 (T, B): the raw env reward r_t of eq 9 received after actions[t]; where the episode was
+    truncated after step t, plus gamma V(s_final) of its final state (see RolloutWorker.collect)."""
     behaviour_logp: np.ndarray
     """float32 (T, B): log pi_act(a_t | s_t) of the acting policy, summed over UVs and components."""
     dones: np.ndarray

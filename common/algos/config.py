@@ -15,6 +15,7 @@ from typing import Any
 
 ALGO_NAMES = ("drl-disastervc", "impala", "impact", "ca2c")
 SURROGATES = ("gae-vtrace-clip", "vtrace", "nstep")
+ARCHITECTURES = ("ego", "paper")
 OPTIMIZERS = ("adam", "rmsprop")
 
 
@@ -105,12 +106,25 @@ class AlgoConfig:
     """Width of the two fully connected layers (section 4.2.1). Ours."""
     pc_channels: int = 32
     """Channels of the deconvolutional pixel-control head. Ours."""
+    architecture: str = "ego"
+    """``"ego"``: beyond the paper, every UV's policy reads a crop of the grid centred on itself and a
+    global view centred on it, through encoders the UVs share, and scores every move of the move table
+    (:mod:`~disastervc.common.models.ego`); MHRA and pixel control sit on top of it. ``"paper"``: section
+    4.2's 3D CNN over the whole grid with the factorised (polar, azimuth, distance) policy
+    (:mod:`~disastervc.common.models.network`). Reports say which one produced each number."""
+    ego_radius_cubes: int = 5
+    """``ego`` only: the local crop reaches this many cubes (20 m each) to every side of the UV; 5 is one
+    longest move (100 m)."""
+    ego_pool_cubes: int = 5
+    """``ego`` only: the global view's squares are this many cubes wide (5 = 100 m)."""
 
     def __post_init__(self) -> None:
         if self.name not in ALGO_NAMES:
             raise ValueError(f"name must be one of {ALGO_NAMES}, got {self.name!r}")
         if self.surrogate not in SURROGATES:
             raise ValueError(f"surrogate must be one of {SURROGATES}, got {self.surrogate!r}")
+        if self.architecture not in ARCHITECTURES:
+            raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {self.architecture!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         self._check_ranges()
@@ -143,7 +157,8 @@ class AlgoConfig:
         counts = {"unroll_length": self.unroll_length, "batch_size": self.batch_size, "b_M": self.b_M,
                   "b_K": self.b_K, "heads": self.heads, "attention_head_dim": self.attention_head_dim,
                   "pc_n_step": self.pc_n_step, "t_tar": self.t_tar, "t_sync": self.t_sync,
-                  "fc_width": self.fc_width, "pc_channels": self.pc_channels}
+                  "fc_width": self.fc_width, "pc_channels": self.pc_channels,
+                  "ego_radius_cubes": self.ego_radius_cubes, "ego_pool_cubes": self.ego_pool_cubes}
         for key, value in counts.items():
             if not (isinstance(value, int) and value >= 1):
                 raise ValueError(f"{key} must be an integer >= 1, got {value!r}")
@@ -162,6 +177,11 @@ class AlgoConfig:
     def sequences_per_batch(self) -> int:
         """B of a :class:`~disastervc.common.algos.batch.TrajectoryBatch`: batch_size // unroll_length."""
         return self.batch_size // self.unroll_length
+
+    @property
+    def per_move_policy(self) -> bool:
+        """True when the policy scores move-table rows (``ego``), False for the factorised components."""
+        return self.architecture == "ego"
 
     @property
     def needs_target_network(self) -> bool:

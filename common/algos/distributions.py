@@ -8,7 +8,9 @@ entropy (eq 14) are sums.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -66,6 +68,38 @@ def sample_actions(logits: torch.Tensor, action_dims: Sequence[int],
     actions = torch.stack(picks, dim=-1).reshape(n_rows, n_uvs * len(action_dims)).to(torch.int64)
     # the joint log-prob of what was drawn, from the log-softmax already at hand (= joint_log_prob)
     return actions, torch.stack(picked_log_probs, dim=-1).sum(dim=(-1, -2))
+
+
+@dataclass(frozen=True)
+class ActionLayout:
+    """How a policy's categorical components map onto the env's per-UV (polar, azimuth, distance) triples.
+
+    Factorised (the paper's): the components are the triple itself, dims (n_polar, n_azimuth,
+    n_distance). Per move (``per_move``): one categorical per UV over the move-table rows,
+    dims (n_polar * n_azimuth * n_distance,), whose index is :func:`flat_move_index` of the triple.
+    The functions above take the policy's actions and ``dims``; the env and the wire keep triples."""
+
+    env_dims: tuple[int, int, int]
+    per_move: bool
+
+    @property
+    def dims(self) -> tuple[int, ...]:
+        return (math.prod(self.env_dims),) if self.per_move else self.env_dims
+
+    def policy_actions(self, env_actions: torch.Tensor, n_uvs: int) -> torch.Tensor:
+        """(..., U * 3) env triples -> (..., U * len(dims)) the policy's component indices."""
+        return flat_move_index(env_actions, n_uvs, self.env_dims) if self.per_move else env_actions
+
+    def env_actions(self, policy_actions: torch.Tensor) -> torch.Tensor:
+        """Inverse of :meth:`policy_actions`: (..., U * len(dims)) -> (..., U * 3) int64."""
+        if not self.per_move:
+            return policy_actions
+        triples = []
+        rest = policy_actions
+        for size in reversed(self.env_dims):
+            triples.append(rest % size)
+            rest = torch.div(rest, size, rounding_mode="floor")
+        return torch.stack(triples[::-1], dim=-1).reshape(*policy_actions.shape[:-1], -1).to(torch.int64)
 
 
 def flat_move_index(actions: torch.Tensor, n_uvs: int, action_dims: Sequence[int]) -> torch.Tensor:

@@ -20,24 +20,25 @@ from torch import nn
 from disastervc.common.algos import losses
 from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.config import AlgoConfig
-from disastervc.common.algos.distributions import flat_move_index, joint_log_prob
+from disastervc.common.algos.distributions import ActionLayout, flat_move_index, joint_log_prob
 from disastervc.common.algos.normalization import ReturnScale
 from disastervc.common.algos.objectives import PolicyTerms, pixel_control_term, policy_terms
+from disastervc.common.models.ego import EgoNet
 from disastervc.common.models.network import DisasterVCNet, ModelOutput, build_model
 
-CHECKPOINT_FORMAT = 2
-"""2: MHRA reads each cube's coordinates and normalises its branch (pre-LN, a different set of
-weights); a format-1 checkpoint loads only where it has no MHRA (``use_mhra`` False)."""
+CHECKPOINT_FORMAT = 3
+"""3: the observation's channel 0 gives every UV its own marker (DisasterSim's second reading), the
+config names its ``architecture`` and the models carry a ``return_scale`` buffer. A policy of format 1
+or 2 was trained on the first encoding (every UV 1.0, obstacles 0.5) and would read today's
+observations wrongly, so it is refused."""
 
 
 def check_checkpoint_format(state: dict[str, Any]) -> None:
     """Raise ValueError unless ``state`` (a :meth:`Learner.state_dict`) fits this version's networks."""
     found = state.get("format")
-    if found == 1 and isinstance(state.get("config"), dict) and state["config"].get("use_mhra") is False:
-        return  # no MHRA: its weights are those of today's network
-    if found == 1:
-        raise ValueError("checkpoint format 1 holds the earlier MHRA (no cube coordinates, LayerNorm after "
-                         "the shortcut), whose weights do not fit this network: train it again")
+    if found in (1, 2):
+        raise ValueError(f"checkpoint format {found} was trained on the first observation encoding (every UV "
+                         "written as 1.0, obstacles 0.5), which today's observations no longer use: train it again")
     if found != CHECKPOINT_FORMAT:
         raise ValueError(f"checkpoint format {found!r} is not {CHECKPOINT_FORMAT}")
 
@@ -99,9 +100,10 @@ class Learner:
         self.n_uvs = int(n_uvs)
         self.action_dims = tuple(int(v) for v in action_dims)
         self.device = torch.device(device)
-        self.model: DisasterVCNet = build_model(self.obs_shape, self.n_uvs, self.action_dims, config)
+        self.layout = ActionLayout(self.action_dims, config.per_move_policy)  # type: ignore[arg-type]
+        self.model: DisasterVCNet | EgoNet = build_model(self.obs_shape, self.n_uvs, self.action_dims, config)
         self.model.to(self.device)
-        self.target_model: DisasterVCNet | None = None
+        self.target_model: DisasterVCNet | EgoNet | None = None
         if config.needs_target_network:
             self.target_model = copy.deepcopy(self.model).requires_grad_(False).eval()
         self.optimizer = make_optimizer(config, list(self.model.parameters()))
@@ -112,15 +114,18 @@ class Learner:
         self.published_at = 0
 
     # -- Algorithm 2, lines 6-15 -------------------------------------------------------------------------
-    def update(self, batch: TrajectoryBatch) -> LearnerStats:
+    def update(self, batch: TrajectoryBatch, first_use: bool = True) -> LearnerStats:
         """One gradient step on ``batch`` (Algorithm 2, lines 6-9), then the target sync every t_tar.
 
         ``batch`` is trusted: in-process batches come from a RolloutWorker, and the services run
         ``TrajectoryBatch.validate`` on what arrives from the wire before it gets here (once, not once
+        ``first_use``: whether this is the batch's first use; only then are its returns folded into the
+        return normaliser, so a batch replayed b_K times by the RER counts once, like a fresh one.
+
         per use of a replayed batch)."""
         data = {name: _tensor(array).to(self.device) for name, array in batch.arrays().items()}
         T, B = batch.unroll_length, batch.n_sequences
-        loss_terms, terms = self._losses(data, T, B)
+        loss_terms, terms = self._losses(data, T, B, first_use)
         total = losses.total_loss(loss_terms, self.config)
         grad_norm = self._step(total)
         self.updates += 1
@@ -134,20 +139,23 @@ class Learner:
             policy_lag=float(np.mean(self.weight_version - batch.weight_version)),
             return_scale=self.return_scale.scale if self.config.reward_normalization else 1.0)
 
-    def _losses(self, data: dict[str, torch.Tensor], T: int, B: int) -> tuple[losses.LossTerms, PolicyTerms]:
+    def _losses(self, data: dict[str, torch.Tensor], T: int, B: int,
+                first_use: bool) -> tuple[losses.LossTerms, PolicyTerms]:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
         self.model.train()
         online = self.model(obs_flat, compute_pc=False)
         target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online)
         logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
         values = online.value.reshape(T + 1, B)
-        learner_logp = joint_log_prob(logits, data["actions"], self.action_dims)
-        target_logp = joint_log_prob(target_logits.reshape(T + 1, B, *logits.shape[2:])[:T], data["actions"],
-                                     self.action_dims)
+        policy_actions = self.layout.policy_actions(data["actions"], self.n_uvs)
+        learner_logp = joint_log_prob(logits, policy_actions, self.layout.dims)
+        target_logp = joint_log_prob(target_logits.reshape(T + 1, B, *logits.shape[2:])[:T], policy_actions,
+                                     self.layout.dims)
         rewards = data["rewards"] * self.config.reward_scale
         discounts = self.config.gamma * (~data["dones"]).to(rewards.dtype)
         if self.config.reward_normalization:
-            self.return_scale.update(rewards, discounts)
+            if first_use:
+                self.return_scale.update(rewards, discounts)
             rewards = rewards / self.return_scale.scale
         terms = policy_terms(self.config, learner_logp, data["behaviour_logp"], target_logp, rewards,
                              discounts, values)
@@ -160,7 +168,7 @@ class Learner:
                                          bootstrap_max_q.reshape(T + 1, B, *bootstrap_max_q.shape[1:]),
                                          self.model.pc_cell_shape)
         return losses.LossTerms(policy=terms.policy_loss, value=losses.value_loss(values[:T], terms.value_targets),
-                                entropy=losses.entropy_bonus(logits, self.action_dims), pixel_control=pc_loss), terms
+                                entropy=losses.entropy_bonus(logits, self.layout.dims), pixel_control=pc_loss), terms
 
     @torch.no_grad()
     def _target_outputs(self, obs_flat: torch.Tensor, online: ModelOutput
@@ -202,7 +210,10 @@ class Learner:
         return self.weight_version, self.weights()
 
     def weights(self) -> dict[str, np.ndarray]:
-        """CPU numpy copy of the online model's state (what :class:`ActorPolicy` loads)."""
+        """CPU numpy copy of the online model's state (what :class:`ActorPolicy` loads), its
+        ``return_scale`` buffer set to the divisor of the rewards now, so that an actor can read the
+        value head in reward units (it bootstraps truncated episodes with it)."""
+        self._stamp_return_scale()
         return {name: t.detach().cpu().numpy().copy() for name, t in self.model.state_dict().items()}
 
     # -- checkpoints ----------------------------------------------------------------------------------
@@ -216,10 +227,15 @@ class Learner:
             "target": None if self.target_model is None else self.target_model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "return_scale": self.return_scale.state_dict(),
+    def _stamp_return_scale(self) -> None:
+        scale = self.return_scale.scale if self.config.reward_normalization else 1.0
+        self.model.return_scale.fill_(scale)
+
             "counters": {"updates": self.updates, "weight_version": self.weight_version,
                          "target_synced_at": self.target_synced_at, "published_at": self.published_at},
         }
 
+        self._stamp_return_scale()
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output; a checkpoint of another algorithm or shape raises ValueError."""
         check_checkpoint_format(state)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from disastervc.common.algos.config import AlgoConfig
-from disastervc.common.algos.distributions import sample_actions
+from disastervc.common.algos.distributions import ActionLayout, sample_actions
 from disastervc.common.algos.learner import check_checkpoint_format
 from disastervc.common.models.network import build_model
 
@@ -24,6 +24,7 @@ class ActorPolicy:
         self.action_dims = tuple(int(v) for v in action_dims)
         self.config = config
         self.device = torch.device(device)
+        self.layout = ActionLayout(self.action_dims, config.per_move_policy)  # type: ignore[arg-type]
         self.model = build_model(self.obs_shape, self.n_uvs, self.action_dims, config).to(self.device).eval()
         self.model.requires_grad_(False)
         self.version = 0
@@ -38,8 +39,19 @@ class ActorPolicy:
                              f"got {obs.shape}")
         with torch.no_grad():
             logits = self.model(torch.from_numpy(obs).to(self.device), compute_pc=False).logits
-            actions, logp = sample_actions(logits, self.action_dims, rng, greedy=greedy)
+            actions, logp = sample_actions(logits, self.layout.dims, rng, greedy=greedy)
+            actions = self.layout.env_actions(actions)
         return actions.cpu().numpy(), logp.cpu().numpy().astype(np.float32)
+
+    def value_in_reward_units(self, obs: np.ndarray) -> np.ndarray:
+        """V(s) (N,) float32 of obs (N, 2, Z, X, Y) in env reward units: the value head predicts returns
+        of rewards divided by the learner's return scale (and multiplied by ``reward_scale``), so it is
+        multiplied back by the ``return_scale`` the weights were published with."""
+        with torch.no_grad():
+            value = self.model(torch.from_numpy(np.asarray(obs, dtype=np.float32)).to(self.device),
+                               compute_pc=False).value
+            value = value * self.model.return_scale / self.config.reward_scale
+        return value.cpu().numpy().astype(np.float32)
 
     def load_weights(self, version: int, weights: dict[str, np.ndarray]) -> None:
         """Install published weights (:meth:`Learner.publish_weights`); wrong names or shapes raise

@@ -20,6 +20,7 @@ from disastervc.common.models.pixel_control import PixelControlHead
 
 if TYPE_CHECKING:  # the config lives in algos, which imports this module
     from disastervc.common.algos.config import AlgoConfig
+    from disastervc.common.models.ego import EgoNet
 from torch import nn
 
 
@@ -42,6 +43,9 @@ def stem_stride(obs_grid: Sequence[int], attention_grid: Sequence[int]) -> tuple
 
 class DisasterVCNet(nn.Module):
     """Policy, value and pixel-control network of DRL-DisasterVC(3D); build it with :func:`build_model`."""
+
+    per_move_policy = False
+    """Logits are the three components side by side (B, U, sum(action_dims))."""
 
     def __init__(self, obs_shape: Sequence[int], n_uvs: int, action_dims: Sequence[int],
                  config: AlgoConfig) -> None:
@@ -71,6 +75,7 @@ class DisasterVCNet(nn.Module):
         if config.use_pc:
             self.pixel_control = PixelControlHead(config.fc_width, config.pc_channels, self.coarse_grid_shape,
                                                   self.pc_grid_shape, n_uvs, self.n_pc_actions)
+        self.register_buffer("return_scale", torch.ones(()))
 
     def forward(self, obs: torch.Tensor, compute_pc: bool = True) -> ModelOutput:
         """obs (B, 2, Z, X, Y) -> :class:`ModelOutput`; ``compute_pc=False`` skips the PC head (acting)."""
@@ -86,7 +91,13 @@ class DisasterVCNet(nn.Module):
 
 
 def build_model(obs_shape: tuple[int, ...], n_uvs: int, action_dims: tuple[int, int, int],
-                config: AlgoConfig) -> DisasterVCNet:
-    """The network for observations of ``obs_shape`` (2, Z, X, Y), ``n_uvs`` UVs and per-UV
-    ``action_dims`` (n_polar, n_azimuth, n_distance), configured by ``config``."""
+                config: AlgoConfig) -> DisasterVCNet | EgoNet:
+    """The network of ``config.architecture`` for observations of ``obs_shape`` (2, Z, X, Y), ``n_uvs``
+    UVs and per-UV ``action_dims`` (n_polar, n_azimuth, n_distance): a :class:`DisasterVCNet` or an
+    :class:`~disastervc.common.models.ego.EgoNet`. Both return :class:`ModelOutput` and carry a
+    ``return_scale`` buffer (what the learner divided rewards by when the weights were published)."""
+    if config.architecture == "ego":
+        from disastervc.common.models.ego import EgoNet  # ego builds on this module
+
+        return EgoNet(obs_shape, n_uvs, action_dims, config)
     return DisasterVCNet(obs_shape, n_uvs, action_dims, config)

@@ -63,6 +63,11 @@ class BatchStepInfo:
     """(N,) slot index of the returned observation (0 for envs that were just reset)."""
     finished: list[FinishedEpisode] = field(default_factory=list)
     """Episodes that ended in this step, in env order."""
+    truncated_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """(K,) rows whose episode was truncated (T slots) in this step."""
+    truncated_obs: np.ndarray | None = None
+    """(K, 2, Z, X, Y) float32: those rows' final observations, from before their reset (a learner
+    bootstraps from them: truncation is not part of the state). None when K = 0."""
 
 
 class BatchedDisasterSim:
@@ -130,13 +135,16 @@ class BatchedDisasterSim:
         self._episode_length += 1
         done = slot.terminated | slot.truncated
         finished: list[FinishedEpisode] = []
+        info = BatchStepInfo(reward_efficiency=slot.reward_efficiency, reward_penalty=slot.reward_penalty,
+                             slot=self._core.slot, finished=finished)
+        if slot.truncated.any():
+            info.truncated_rows, info.truncated_obs = self._final_observations(slot.truncated)
         if done.any():
-            finished = self._finished_episodes(done, self._core.metrics(), slot.terminated)
+            finished.extend(self._finished_episodes(done, self._core.metrics(), slot.terminated))
             self._core.reset(done)
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
-        info = BatchStepInfo(reward_efficiency=slot.reward_efficiency, reward_penalty=slot.reward_penalty,
-                             slot=self._core.slot.copy(), finished=finished)
+        info.slot = self._core.slot.copy()
         return self._observe(), slot.reward, slot.terminated, slot.truncated, info
 
     def sample_actions(self) -> np.ndarray:
@@ -173,6 +181,16 @@ class BatchedDisasterSim:
             episode_return=float(self._episode_return[row]), episode_length=int(self._episode_length[row]),
             terminated=bool(terminated[row]),
         ) for row in np.flatnonzero(done)]
+
+    def _final_observations(self, rows_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The observations of the rows ``rows_mask`` selects, written afresh (the incremental buffer
+        belongs to the batch's next observation)."""
+        rows = np.flatnonzero(rows_mask)
+        core = self._core
+        final = np.empty((rows.size, *self.obs_shape), dtype=np.float32)
+        core.observation.write_dense(final, core.uv_position_m[rows], core.uv_energy_kj[rows] / self.params.e0_kj,
+                                     core.poi_remaining_mbit[rows])
+        return rows, final
 
     def _observe(self) -> np.ndarray:
         self._core.write_observation(self._obs)

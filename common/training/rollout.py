@@ -45,6 +45,13 @@ class RolloutWorker:
     def collect(self) -> tuple[TrajectoryBatch, list[FinishedEpisode], RolloutTiming]:
         """One unroll; returns fresh arrays (the batch may be sent or stored while the next is made).
 
+        Where an episode was truncated after step t (its T slots ran out), ``rewards[t]`` is the env
+        reward plus gamma V(s_final) of the final state, by the acting policy's value head in reward
+        units (:meth:`ActorPolicy.value_in_reward_units`), and ``dones[t]`` is True: the learner cuts the
+        return there as at a termination, so it bootstraps from the state the episode really ended in,
+        not from the next episode's first state and not from zero (the observation does not show the
+        slot, so the end of the T slots is not part of the state). At a termination nothing is added.
+
         The observations go straight into a new array that the batch then owns: cheaper than filling
         one buffer and copying it out (32 MB on city-earthquake), the largest cost of an actor outside
         its env and policy."""
@@ -63,6 +70,11 @@ class RolloutWorker:
             obs_buffer[t + 1] = obs
             self._actions[t] = actions
             self._rewards[t] = rewards
+            if info.truncated_rows.size:  # bootstrap where the T slots ran out (not part of the state)
+                started = time.perf_counter()
+                bootstrap = self.policy.value_in_reward_units(info.truncated_obs)
+                self._rewards[t, info.truncated_rows] += self.policy.config.gamma * bootstrap
+                timing.policy_s += time.perf_counter() - started
             self._logp[t] = logp
             self._dones[t] = terminated | truncated
             finished.extend(info.finished)

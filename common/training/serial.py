@@ -148,24 +148,32 @@ class SerialTrainer:
         return summary
 
     def train_round(self) -> dict[str, float]:
-        """Each worker in turn unrolls once, its batch goes into the replay, and the learner takes the
-        batch's share of updates (b_K with RER, else 1) right away. Updating after each batch, rather
-        than after all workers, matters without RER: the one-slot queue would let the second worker's
-        batch evict the first one unserved, wasting half the experience. Returns the last update's stats."""
-        updates_per_batch = self.algo.b_K if self.algo.use_rer else 1
+        """Each worker in turn unrolls once and its batch goes into the RER; before a batch is added to
+        a full RER, the learner updates on what the RER serves (the batch at the indicator m, which
+        then scrolls to (m + 1) mod b_M) until a slot frees, i.e. until a batch retires at its b_K-th
+        use. So, as in the distributed form, the RER holds up to b_M batches, every batch is used
+        exactly b_K times (none is evicted unserved) and the learner makes b_K updates per batch on
+        average; the first b_M batches only fill it. Without RER (b_M = b_K = 1) every batch is used
+        once, right before the next is added. Returns the last update's stats ({} while filling)."""
         stats: dict[str, float] = {}
         for worker in self.workers:
             batch, finished, _ = worker.collect()
             self.env_steps += batch.n_transitions
             self.tracker.add(finished)
+            while self.replay.occupancy >= self.replay.capacity:
+                stats = self._update_from_replay()
             self.replay.add(batch, batch.n_transitions)
-            for _ in range(updates_per_batch):
-                item = self.replay.sample()
-                if item is None:
-                    break
-                stats = stats_to_dict(self.learner.update(item))
-                if self.learner.should_publish():
-                    self._broadcast(*self.learner.publish_weights())
+        if self.replay.capacity == 1:  # no RER: use the batch now, not one worker later
+            stats = self._update_from_replay()
+        return stats
+
+    def _update_from_replay(self) -> dict[str, float]:
+        first_use = self.replay.peek_uses() == 0
+        item = self.replay.sample()
+        assert item is not None, "the learner only samples a non-empty RER"
+        stats = stats_to_dict(self.learner.update(item, first_use=first_use))
+        if self.learner.should_publish():
+            self._broadcast(*self.learner.publish_weights())
         return stats
 
     def _evaluate(self) -> dict[str, float]:
