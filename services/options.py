@@ -17,6 +17,11 @@ EVAL_EPISODES_HELP = ("Episodes scored at the end (default 3; 0: none), actions 
                       "with a fixed seed, as dvc-eval does.")
 
 
+def version_option(command: Callable[..., Any]) -> Callable[..., Any]:
+    """``--version``: the installed disastervc version, the same on every command."""
+    return click.version_option(package_name="disastervc", message="%(prog)s (disastervc) %(version)s")(command)
+
+
 def service_options(command: Callable[..., Any]) -> Callable[..., Any]:
     """--config, the run's identity (--algo, --scene, --run-dir, --seed), the three endpoints,
     --metrics-port and --log-file."""
@@ -36,7 +41,7 @@ def service_options(command: Callable[..., Any]) -> Callable[..., Any]:
     ]
     for option in reversed(options):
         command = option(command)
-    return command
+    return version_option(command)
 
 
 def split_flags(flags: dict[str, Any]) -> tuple[dict[str, Any], dict[str, Any]]:

@@ -23,11 +23,12 @@ from disastervc.common.wire.security import (
 )
 from disastervc.services.coordinator.chaos import DEFAULT_TARGETS, FaultInjector, chaos_report
 from disastervc.services.coordinator.cluster import ClusterRun, RunResult, loopback_endpoints
-from disastervc.services.options import EVAL_EPISODES_HELP
+from disastervc.services.options import EVAL_EPISODES_HELP, version_option
 from disastervc.services.runtime import StopSignal, load_settings
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@version_option
 def main() -> None:
     """Run DisasterVC's distributed actor / replay / learner service."""
 

@@ -33,6 +33,7 @@ from disastervc.common.evaluation import (
 from disastervc.common.sim.scene import Scene, SceneError, load_scene
 from disastervc.common.training.learned_policies import register_learned_policies
 from disastervc.common.training.settings import check_device
+from disastervc.services.options import version_option
 
 
 def parse_assignments(pairs: tuple[str, ...], option: str) -> dict[str, Any]:
@@ -101,6 +102,7 @@ def _render_first_episode(result: EvalResult, scene: Scene, folder: Path) -> lis
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@version_option
 @click.option("--algo", required=True, metavar="NAME",
               help="Policy to evaluate: one of the registered names (random, sp-ga, and learned algorithms).")
 @click.option("--checkpoint", type=click.Path(exists=True, dir_okay=False, path_type=Path), default=None,

@@ -22,6 +22,7 @@ import torch
 
 from disastervc.common.experiments.presets import EXPERIMENTS, PRESETS, Preset, get_preset
 from disastervc.common.experiments.runner import rewrite_report, run_experiment
+from disastervc.services.options import version_option
 
 
 def _check_device(device: str) -> str:
@@ -62,6 +63,7 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@version_option
 @click.argument("experiment", type=click.Choice(EXPERIMENTS))
 @click.option("--preset", "preset_name", type=click.Choice(tuple(PRESETS)), default="smoke", show_default=True,
               help="Scale: smoke (minutes, CI), cpu (150k env steps per run: main or ablation about half an hour "

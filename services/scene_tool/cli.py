@@ -7,7 +7,7 @@
     dvc-scene validate city.json
 
 A user's mistake (a bad scene file, an impossible option) ends with a one-line ``Error: ...`` and exit
-status 1, not a traceback.
+status 1, not a traceback; a refused command line (an existing ``--out`` without ``--overwrite``) with 2.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import numpy as np
 
 from disastervc.common.sim.generate import CitySpec, generate_city
 from disastervc.common.sim.scene import OBSTACLE_KINDS, Scene, SceneError, load_scene
+from disastervc.services.options import version_option
 
 PAPER_POI_RANGE = (175, 475)
 """Section 6.3.1 varies P over 175..475; other counts work but are outside the paper's experiments."""
@@ -51,7 +52,8 @@ def _load(name_or_path: str) -> Scene:
         raise click.ClickException(str(exc)) from None
 
 
-@click.group()
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@version_option
 def main() -> None:
     """Generate, draw and check DisasterSim scene files (format disastervc-scene/1)."""
 
@@ -65,9 +67,12 @@ def main() -> None:
               help="Generator seed: the same options always give the same file.")
 @click.option("--out", "out_path", type=_OUT_PATH, required=True, help="Scene file (JSON) to write.")
 @click.option("--name", default="", help="Scene name; default city-p<P>-u<U>-s<seed>.")
-def generate(n_pois: int, n_uvs: int, seed: int, out_path: Path, name: str) -> None:
+@click.option("--overwrite", is_flag=True, help="Replace --out if it exists (without it an existing file is kept).")
+def generate(n_pois: int, n_uvs: int, seed: int, out_path: Path, name: str, overwrite: bool) -> None:
     """Write a reproducible city-earthquake scene: a street grid of standing and collapsed buildings
     and ruins, PoIs on walls, roofs and the ground."""
+    if out_path.exists() and not overwrite:
+        raise click.UsageError(f"--out {out_path} exists: pass --overwrite to replace it, or choose another file")
     try:
         scene = generate_city(CitySpec(n_pois=n_pois, n_uvs=n_uvs, seed=seed, name=name))
     except (ValueError, SceneError) as exc:

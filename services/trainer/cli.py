@@ -16,11 +16,12 @@ from disastervc.common.training.checkpoint import CheckpointError
 from disastervc.common.training.run_dir import RunDirError, claim_run_dir
 from disastervc.common.training.serial import SerialTrainer
 from disastervc.common.training.settings import parse_assignments, resolve_train_config
-from disastervc.services.options import EVAL_EPISODES_HELP
+from disastervc.services.options import EVAL_EPISODES_HELP, version_option
 from disastervc.services.runtime import StopSignal
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@version_option
 @click.option("--config", "config_file", type=click.Path(exists=True, dir_okay=False, path_type=Path),
               help="TOML/JSON/YAML file with [train], [algo] and [sim] tables; flags override it.")
 @click.option("--algo", type=click.Choice(ALGO_NAMES), help="Algorithm (default drl-disastervc).")
