@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
+import shlex
 import signal
 import subprocess
 import sys
@@ -13,6 +15,8 @@ from click.testing import CliRunner
 from polling import wait_for
 
 from disastervc.services.coordinator.cli import main
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_a_non_empty_run_dir_is_refused_before_anything_starts(tmp_path: Path):
@@ -48,3 +52,19 @@ def test_ctrl_c_stops_every_process_evaluates_and_says_so(tmp_path: Path):
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["stopped_by"] == "SIGINT" and summary["updates"] > 0 and "zeta" in summary
     assert all(entry["exit_codes"] == [0] for entry in summary["processes"].values())
+
+
+@pytest.mark.slow
+def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
+    recipe = re.search(r"^run: install\n\t(.*)$", (ROOT / "Makefile").read_text(), flags=re.M).group(1)
+    words = shlex.split(recipe.replace("$(BIN)/dvc-cluster", "dvc-cluster").replace("$(MAIN_STEPS)", "600")
+                        .replace("city-earthquake", "tiny").replace("runs/main", str(tmp_path / "main")))
+    assert words[:2] == ["dvc-cluster", "up"]
+    command = [sys.executable, "-m", "disastervc.services.coordinator", *words[1:], "--eval-episodes", "1",
+               "--quiet"]
+    for _ in range(2):
+        result = subprocess.run(command, capture_output=True, text=True, timeout=240)
+        assert result.returncode == 0, result.stderr[-3000:]
+    summary = json.loads((tmp_path / "main" / "summary.json").read_text())
+    assert summary["stopped_by"] == "budget" and summary["env_steps"] >= 600
+    assert len(list((tmp_path / "main" / "tb").iterdir())) == 1  # the first run's events went with it
