@@ -20,7 +20,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from wire_helpers import TINY_ACTION_COMPONENTS as N_ACTION_COMPONENTS
 from wire_helpers import TINY_OBS_SHAPE as OBS_SHAPE
-from wire_helpers import trajectory_arrays
+from wire_helpers import TINY_UNROLL_LENGTH as STEPS
+from wire_helpers import trajectory_arrays as any_length_trajectory
+from zmq.utils.monitor import recv_monitor_message
 
 from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.policy import ActorPolicy
@@ -33,6 +35,13 @@ from disastervc.services.coordinator.scrape import Samples, parse_samples, scrap
 pytestmark = pytest.mark.slow
 N_UVS, ACTION_DIMS = 2, (5, 8, 5)
 HELD_BATCHES = 3
+ACTORS = 6
+"""The run's actor count: actor ids 0-5 are valid, the hostile messages' 5 among them."""
+
+
+def trajectory_arrays(reward: float = 0.0, steps: int = STEPS, sequences: int = 1) -> dict[str, np.ndarray]:
+    """A trajectory of the unroll length the services of a tiny-scene run expect."""
+    return any_length_trajectory(reward, steps, sequences)
 
 
 class Seq:
@@ -76,11 +85,11 @@ def hostile_trajectories(seq: Seq) -> list[tuple[str, list]]:
         ("version", repacked(good(), v=2)),
         ("kind", repacked(good(), kind="weights")),
         ("dtype", with_descriptor(good(), 0, dtype="|O")),  # not on the allow-list (pickled objects)
-        ("dtype", good(rewards=np.zeros((2, 1), dtype=np.float64))),  # allowed, but not for rewards
+        ("dtype", good(rewards=np.zeros((STEPS, 1), dtype=np.float64))),  # allowed, but not for rewards
         ("dtype", bad_bools),
         ("nbytes", [*good()[:1], good()[1][:-4], *good()[2:]]),
         ("nbytes", with_descriptor(good(), 2, nbytes=999)),
-        ("shape", good(rewards=np.zeros((2, 2), dtype=np.float32))),  # B disagrees with the other arrays
+        ("shape", good(rewards=np.zeros((STEPS, 2), dtype=np.float32))),  # B disagrees with the other arrays
         ("shape", with_descriptor(good(), 2, shape=[-1, 1])),
         ("nonfinite", good(rewards=nan_rewards)),
         ("nonfinite", good(obs=inf_obs)),
@@ -93,10 +102,31 @@ def hostile_trajectories(seq: Seq) -> list[tuple[str, list]]:
         ("meta", repacked(good(), meta={"actor_id": "zero", "episodes": []})),
         ("missing_array", [bytes(f) for f in encode("trajectory", missing, meta, seq(), "hostile")]),
         ("unexpected_array", good(secret=np.zeros(3, dtype=np.float32))),
-        ("invalid", good(behaviour_logp=np.full((2, 1), 0.5, dtype=np.float32))),  # log-probability > 0
-        ("invalid", [bytes(f) for f in encode("trajectory", trajectory_arrays(9.0, steps=0), meta, seq(),
-                                              "hostile")]),  # no steps at all
+        ("invalid", good(behaviour_logp=np.full((STEPS, 1), 0.5, dtype=np.float32))),  # log-probability > 0
+        ("range", [bytes(f) for f in encode("trajectory", trajectory_arrays(9.0, steps=0), meta, seq(),
+                                            "hostile")]),  # no steps at all
+        *poisoned_trajectories(seq),
     ]
+
+
+def poisoned_trajectories(seq: Seq) -> list[tuple[str, list]]:
+    """Well-formed trajectories, finite everywhere, with values or sizes no honest actor sends."""
+    good = trajectory_arrays(9.0)
+
+    def sent(meta: dict | None = None, **arrays) -> list:
+        return [bytes(f) for f in encode("trajectory", {**good, **arrays}, meta or {"actor_id": 1, "episodes": []},
+                                         seq(), "hostile")]
+
+    return [
+        ("range", sent(obs=np.full_like(good["obs"], 1e30))),
+        ("range", sent(rewards=np.full_like(good["rewards"], 1e20))),
+        ("range", sent(behaviour_logp=np.full_like(good["behaviour_logp"], -1e30))),
+        ("range", sent(weight_version=np.full_like(good["weight_version"], -2**62))),
+        ("range", sent({"actor_id": 999, "episodes": []})),
+        ("range", sent({"actor_id": -7, "episodes": []})),
+        ("range", [bytes(f) for f in encode("trajectory", trajectory_arrays(9.0, steps=2 * STEPS), {"actor_id": 1,
+                                            "episodes": []}, seq(), "hostile")]),  # T is the unroll length
+    ]  # a B above the bound makes the observation frame larger than libzmq lets in: see the next test
 
 
 def hostile_requests(seq: Seq) -> list[tuple[str, list]]:
@@ -107,7 +137,8 @@ def hostile_requests(seq: Seq) -> list[tuple[str, list]]:
         ("meta", request()),
         ("meta", request(batch_size="all")),
         ("kind", [bytes(f) for f in encode("heartbeat", {}, {}, seq(), "hostile")]),
-        ("too_large", repacked(request(batch_size=1), meta={"batch_size": 1, "pad": "x" * 70_000})),
+        # each frame under the socket's 64 KiB frame cap (a larger one is dropped by libzmq), the sum over
+        ("too_large", [*request(batch_size=1), b"\x00" * 40_000, b"\x00" * 30_000]),
         ("version", repacked(request(batch_size=1), v=0)),
         ("header", [b"\x93\x01\x02"]),
     ]
@@ -140,7 +171,7 @@ class Service:
         self.metrics_port = free_port()
         self.log_path = tmp_path / f"{module}.log"
         config = tmp_path / f"{module}.toml"
-        config.write_text('[train]\nscene = "tiny"\n[cluster]\nweights_wait_s = 60.0\n')
+        config.write_text(f'[train]\nscene = "tiny"\nactors = {ACTORS}\n[cluster]\nweights_wait_s = 60.0\n')
         flags = [f"--{name}={address}" for name, address in endpoints.items()]
         self.process = subprocess.Popen(
             [sys.executable, "-m", f"disastervc.services.{module}", "--config", str(config), *flags,
@@ -220,6 +251,57 @@ def test_replay_rejects_and_counts_hostile_input_and_loses_no_held_batch(tmp_pat
         assert replay.stop() == 0
     finally:
         for sock in sockets:
+            sock.close(linger=0)
+        replay.kill()
+
+
+def peak_rss_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) * 1024
+    raise AssertionError(f"no VmHWM in /proc/{pid}/status")
+
+
+def dropped_by_the_peer(sock: zmq.Socket, frames: list, timeout_s: float = 30.0) -> bool:
+    """Send ``frames`` on ``sock``; whether the peer then closed the connection (a monitor event)."""
+    monitor = sock.get_monitor_socket(zmq.EVENT_DISCONNECTED)
+    try:
+        assert send_message(sock, frames)
+        return monitor.poll(int(timeout_s * 1000)) != 0 and recv_monitor_message(monitor)["event"] == \
+            zmq.EVENT_DISCONNECTED
+    finally:
+        sock.disable_monitor()
+        monitor.close(linger=0)
+
+
+def test_replay_refuses_frames_larger_than_an_honest_trajectory_before_holding_them(tmp_path: Path,
+                                                                                    context) -> None:
+    """One message of 6 frames of 32 MiB (each frame was allowed up to 256 MiB): libzmq drops the peer at
+    the first frame's length, so the replay's peak memory does not grow by the 192 MiB it would hold.
+    B = 11 sequences (the bound is 10) makes an observation frame too large the same way. An honest
+    trajectory still gets in."""
+    addresses = endpoints()
+    replay = Service(tmp_path, "replay", addresses)
+    attacker, wide_sender, actor = (make_socket(context, zmq.PUSH, SocketConfig(), connect=addresses["trajectories"])
+                                    for _ in range(3))
+    seq = Seq()
+    try:
+        wait_for_metrics(replay.metrics_port, lambda s: "dvc_trajectory_batches_received_total" in s, 60,
+                         "the replay to serve metrics")
+        before = peak_rss_bytes(replay.process.pid)
+        assert dropped_by_the_peer(attacker, [np.zeros(32 * 2**20, dtype=np.uint8).data] * 6)
+        wide = encode("trajectory", trajectory_arrays(1.0, sequences=11), {"actor_id": 1, "episodes": []}, seq(),
+                      "hostile")
+        assert dropped_by_the_peer(wide_sender, wide)
+        assert send_message(actor, encode("trajectory", trajectory_arrays(2.0), {"actor_id": 0, "episodes": []},
+                                          seq(), "actor"))
+        samples = wait_for_metrics(replay.metrics_port, lambda s: total(s, "dvc_trajectory_batches_received_total")
+                                   == 1, 60, "the honest trajectory")
+        assert sum(rejected(samples).values()) == 0  # neither reached decode
+        assert peak_rss_bytes(replay.process.pid) - before < 64 * 2**20
+        assert replay.stop() == 0
+    finally:
+        for sock in (attacker, wide_sender, actor):
             sock.close(linger=0)
         replay.kill()
 

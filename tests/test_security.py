@@ -21,7 +21,7 @@ import zmq
 from click.testing import CliRunner
 from wire_helpers import TINY_ACTION_COMPONENTS as N_ACTION_COMPONENTS
 from wire_helpers import TINY_OBS_SHAPE as OBS_SHAPE
-from wire_helpers import Sockets, trajectory_arrays
+from wire_helpers import TINY_UNROLL_LENGTH, Sockets, trajectory_arrays
 
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.config.loader import ConfigError
@@ -317,7 +317,7 @@ def test_learner_weights_and_batches_flow_only_between_allow_listed_keys(tmp_pat
     # held before the learner asks: a request the learner abandons when it re-opens its DEALER after
     # 3 s without batches would otherwise take it (see the report on stale requests)
     push = sockets.make(zmq.PUSH, connect=cluster.trajectories, security=actor)
-    send_message(push, encode("trajectory", trajectory_arrays(1.0, steps=3, sequences=2),
+    send_message(push, encode("trajectory", trajectory_arrays(1.0, steps=TINY_UNROLL_LENGTH, sequences=2),
                               {"actor_id": 0, "episodes": []}, 1, "actor0"))
     assert replay.wait_received(1, timeout_s=10.0)
     config_file = tmp_path / "learner.toml"

@@ -12,6 +12,8 @@ from disastervc.common.wire.sockets import SocketConfig, make_socket
 TINY_OBS_SHAPE = (2, 5, 15, 15)
 """Observation of the tiny scene: 2 UVs, action dims (5, 8, 5), so 6 action components."""
 TINY_ACTION_COMPONENTS = 6
+TINY_UNROLL_LENGTH = 15
+"""T of the default algorithm (drl-disastervc): a service of a tiny-scene run takes no other."""
 
 
 def trajectory_arrays(reward: float = 0.0, steps: int = 2, sequences: int = 1) -> dict[str, np.ndarray]:

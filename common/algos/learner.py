@@ -109,6 +109,8 @@ class Learner:
         self.optimizer = make_optimizer(config, list(self.model.parameters()))
         self.return_scale = ReturnScale(config.return_scale_decay, config.return_scale_floor)
         self.updates = 0
+        self.skipped_updates = 0
+        """Updates whose loss or gradient norm was not finite: no step was taken (not counted in updates)."""
         self.weight_version = 0
         self.target_synced_at = 0
         self.published_at = 0
@@ -128,9 +130,12 @@ class Learner:
         loss_terms, terms = self._losses(data, T, B, first_use)
         total = losses.total_loss(loss_terms, self.config)
         grad_norm = self._step(total)
-        self.updates += 1
-        if self.target_model is not None and self.updates % self.config.t_tar == 0:
-            self.sync_target()
+        if not np.isfinite(grad_norm):  # one bad batch must not make every parameter NaN
+            self.skipped_updates += 1
+        else:
+            self.updates += 1
+            if self.target_model is not None and self.updates % self.config.t_tar == 0:
+                self.sync_target()
         return LearnerStats(
             total_loss=total.item(), policy_loss=loss_terms.policy.item(), value_loss=loss_terms.value.item(),
             entropy=loss_terms.entropy.item(), pc_loss=loss_terms.pixel_control.item(), grad_norm=grad_norm,
@@ -185,9 +190,15 @@ class Learner:
         return logits, None if head is None else head.max_q(hidden)
 
     def _step(self, total: torch.Tensor) -> float:
+        """The gradient step; none (and NaN or inf returned) where the loss or gradient norm is not finite."""
         self.optimizer.zero_grad(set_to_none=True)
+        if not bool(torch.isfinite(total)):
+            return float("nan")
         total.backward()
         grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), self.config.max_grad_norm)
+        if not bool(torch.isfinite(grad_norm)):
+            self.optimizer.zero_grad(set_to_none=True)
+            return float(grad_norm)
         self.optimizer.step()
         return float(grad_norm)
 

@@ -58,6 +58,8 @@ class ReturnScale:
     def update(self, rewards: torch.Tensor, discounts: torch.Tensor) -> None:
         """Fold one batch's partial returns into the average."""
         batch_mean_square = float(partial_discounted_returns(rewards, discounts).pow(2).mean())
+        if not math.isfinite(batch_mean_square):  # folded in, it would divide every later reward to 0
+            return
         self.mean_square = self.decay * self.mean_square + (1.0 - self.decay) * batch_mean_square
         self.batches += 1
 
@@ -73,5 +75,8 @@ class ReturnScale:
         return {"mean_square": self.mean_square, "batches": self.batches}
 
     def load_state_dict(self, state: dict[str, float | int]) -> None:
-        self.mean_square = float(state["mean_square"])
-        self.batches = int(state["batches"])
+        """A non-finite saved average (written before updates skipped them) starts afresh."""
+        mean_square = float(state["mean_square"])
+        finite = math.isfinite(mean_square) and mean_square >= 0
+        self.mean_square = mean_square if finite else 0.0
+        self.batches = int(state["batches"]) if finite else 0

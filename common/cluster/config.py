@@ -22,7 +22,6 @@ from disastervc.common.wire.schemas import MAX_HELD_BATCHES
 from disastervc.common.wire.security import check_curve_settings
 from disastervc.common.wire.sockets import SocketConfig
 
-
 ENDPOINT_SCHEMES = ("tcp", "ipc", "inproc")
 
 
@@ -73,6 +72,10 @@ class ClusterConfig:
     a request may list. None: b_M + batch_prefetch + 2 where the algorithm replays (RER; every batch
     the replay still holds is then among them), 0 where it does not; 0 turns it off. Memory: that
     many batches (32 MB each on city-earthquake)."""
+    max_trajectory_sequences: int = 0
+    """B, the sequences one trajectory message may carry; a larger one is rejected. 0: what an actor
+    steps by default (``train.envs_per_actor``, or one learner batch's sequences); raise it for actors
+    started with a larger ``--envs``."""
     weights_wait_s: float = 120.0
     """How long a new actor waits for its first weights before it gives up (exit status 3)."""
     restart_budget: int = 5
@@ -114,7 +117,8 @@ class ClusterConfig:
             if not getattr(self, name) > 0:
                 raise ValueError(f"cluster.{name} must be > 0, got {getattr(self, name)!r}")
         at_least_one = ("batch_prefetch", "actor_threads")
-        for name in ("batch_prefetch", "restart_budget", "base_metrics_port", "actor_threads", "learner_threads"):
+        for name in ("batch_prefetch", "restart_budget", "base_metrics_port", "actor_threads", "learner_threads",
+                     "max_trajectory_sequences"):
             value = getattr(self, name)
             minimum = 1 if name in at_least_one else 0
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
@@ -125,6 +129,11 @@ class ClusterConfig:
                                  or not 0 <= held <= MAX_HELD_BATCHES):
             raise ValueError(f"cluster.learner_held_batches must be an integer from 0 to {MAX_HELD_BATCHES} "
                              f"(what a batch request may list), or unset; got {held!r}")
+
+    def actor_count(self, train_actors: int) -> int:
+        """Actors of the run: the hosts' where hosts are listed, else ``train.actors``. Actor ids are
+        0 .. count - 1, and a trajectory naming another is rejected."""
+        return sum(host.actors for host in self.hosts) if self.hosts else train_actors
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -62,8 +62,11 @@ _DEFAULT_LIMITS = DecodeLimits()
 REASONS = (
     "truncated", "extra_frames", "frame", "too_large", "signature", "header", "version", "kind",
     "dtype", "shape", "nbytes", "nonfinite", "unexpected_array", "missing_array", "meta", "duplicate",
+    "range", "flood",
 )
-"""Every ``ProtocolError.reason`` decode and SequenceGuard can produce (a bounded label set)."""
+"""Every ``ProtocolError.reason`` decode and SequenceGuard can produce (a bounded label set), and
+"range": a value outside what an honest sender can produce (see :mod:`.bounds`), and "flood": more
+requests outstanding than a service allows one connection."""
 
 
 class ProtocolError(ValueError):

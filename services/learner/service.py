@@ -5,6 +5,10 @@ scalars, and resumes from its newest checkpoint.
 
 ``ca2c`` is synchronous advantage actor-critic: with ``synchronous=True`` the learner steps its own
 envs with the current weights and updates on each fresh batch (no actors, no replay).
+
+A batch from the wire is checked against :class:`TrajectoryBounds` (T, B, magnitudes, the actor id,
+a weight version no newer than the newest published) before it is used or kept; an update whose loss
+or gradient norm is still not finite is skipped and counted (``dvc_learner_updates_skipped_total``).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
+from disastervc.common.wire.bounds import bounds_for_run, with_frame_cap
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_repeat_schema, batch_schema
 from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
@@ -109,7 +114,10 @@ class LearnerService:
         self.seq = 0
         self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
         self.republish = RepublishTimer(cluster.republish_interval_s)
-        self.schemas = {"batch": batch_schema(self.obs_shape, self.n_uvs * 3), "batch_repeat": batch_repeat_schema()}
+        self.bounds = bounds_for_run(train, cluster, self.scene)
+        self.schemas = {"batch": batch_schema(self.obs_shape, self.n_uvs * 3,
+                                              self.bounds.decode_limits(self.obs_shape, self.n_uvs * 3)),
+                        "batch_repeat": batch_repeat_schema()}
         held = cluster.learner_held_batches
         if held is None:
             held = min(self.algo.b_M + cluster.batch_prefetch + 2, MAX_HELD_BATCHES) if self.algo.use_rer else 0
@@ -133,6 +141,8 @@ class LearnerService:
         self.m_wait = metrics.counter("dvc_learner_wait_seconds_total", "Time spent waiting for batches.")
         self.m_update_s = metrics.counter("dvc_learner_update_seconds_total", "Time spent in updates.")
         self.m_checkpoints = metrics.counter("dvc_learner_checkpoints_total", "Checkpoints written.")
+        self.m_skipped = metrics.counter("dvc_learner_updates_skipped_total",
+                                         "Updates not made: the loss or gradient norm was not finite.")
         self.m_env_steps = metrics.create(catalogue.ENV_STEPS)  # synchronous mode only
         self.m_episodes = metrics.create(catalogue.EPISODES)
         self.m_episode = {name: metrics.create(spec) for name, spec in (
@@ -174,8 +184,8 @@ class LearnerService:
     def _open_dealer(self) -> None:
         if self.dealer is not None:
             self.dealer.close(linger=0)
-        self.dealer = make_socket(self.context, zmq.DEALER, self.cluster.sockets, connect=self.cluster.batches,
-                                  security=self.keys)
+        sockets = with_frame_cap(self.cluster.sockets, self.bounds.frame_bytes(self.obs_shape))
+        self.dealer = make_socket(self.context, zmq.DEALER, sockets, connect=self.cluster.batches, security=self.keys)
         for _ in range(self.cluster.batch_prefetch):
             self._request_batch()
 
@@ -199,6 +209,7 @@ class LearnerService:
         try:
             message = decode(frames, self.schemas)
             batch_id = message.meta.get("batch_id")  # required in a batch_repeat, optional in a batch
+            self.bounds.check_actor_id(message.meta.get("actor_id"))  # a label: from a bounded set
             if message.kind == "batch_repeat":
                 batch = self.held.get(message.sender, batch_id)
                 if batch is None:  # evicted here since the request listed it; the use is lost
@@ -213,8 +224,10 @@ class LearnerService:
                 # the batch) stay so, Learner.update only reads them; the small arrays are copied
                 arrays = {k: v if k == "obs" else np.array(v) for k, v in message.arrays.items() if k != "uses"}
                 batch = TrajectoryBatch.from_arrays(arrays)
+                self.bounds.check_shape(batch)  # first: what follows costs time per transition
                 batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims,
                                check_finite=False)  # decode checked it against the schema
+                self.bounds.check(batch, message.meta.get("actor_id"), self.learner.weight_version)
                 if isinstance(batch_id, int) and not isinstance(batch_id, bool):
                     self.held.keep(message.sender, batch_id, batch)
         except ProtocolError as exc:
@@ -225,7 +238,7 @@ class LearnerService:
             self.m_rejected.labels(reason="invalid").inc()
             self.rejections.warning("invalid", "rejected a batch: %s", exc)
             return None
-        self.m_batches.labels(actor=str(message.meta.get("actor_id", "unknown"))).inc()
+        self.m_batches.labels(actor=str(message.meta["actor_id"])).inc()
         return batch
 
     # -- the loop -------------------------------------------------------------------------------------
@@ -293,8 +306,14 @@ class LearnerService:
 
     def _update(self, batch: TrajectoryBatch, scalars: ScalarWriter) -> None:
         started = time.perf_counter()
+        skipped = self.learner.skipped_updates
         stats = stats_to_dict(self.learner.update(batch))
         self.m_update_s.inc(time.perf_counter() - started)
+        if self.learner.skipped_updates > skipped:
+            self.m_skipped.inc()
+            self.rejections.warning("skipped", "skipped an update: loss %s, gradient norm %s (not finite)",
+                                    stats.get("total_loss"), stats.get("grad_norm"))
+            return
         self.m_updates.inc()
         self.m_transitions.inc(batch.n_transitions)
         for lag in self.learner.weight_version - batch.weight_version:

@@ -11,6 +11,7 @@ import click
 from disastervc.common.algos.config import make_algo_config
 from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.sim.scene import SceneError, load_scene
+from disastervc.common.wire.bounds import bounds_for_run
 from disastervc.services.options import service_options, split_flags
 from disastervc.services.replay.service import ReplayService
 from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process
@@ -29,9 +30,11 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     try:
         with binding_endpoints():
             algo = make_algo_config(settings.train.algo, **settings.train.algo_overrides)
-            probe = BatchedDisasterSim(load_scene(settings.train.scene), n_envs=1, **settings.train.sim_params)
+            scene = load_scene(settings.train.scene)
+            probe = BatchedDisasterSim(scene, n_envs=1, **settings.train.sim_params)
             service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
-                                    probe.n_uvs * 3, metrics, action_dims=probe.action_dims)
+                                    probe.n_uvs * 3, metrics, action_dims=probe.action_dims,
+                                    bounds=bounds_for_run(settings.train, settings.cluster, scene))
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     service.run(StopSignal().install())

@@ -10,13 +10,19 @@ Each batch gets a ``batch_id``. A learner that keeps the batches it was sent lis
 requests (``held``); a use of a batch it holds goes out as a ``batch_repeat`` of a few hundred bytes
 (the batch id and the new use counts) instead of the batch's megabytes again, so of b_K uses only the
 first moves the batch over the network.
+
+What a peer may cost: a trajectory is checked against :class:`TrajectoryBounds` (T, B, magnitudes,
+actor id) before it is stored, and its frames are capped at the largest an honest one has (MAXMSGSIZE,
+before libzmq buffers them). A learner connection may keep at most ``2 * batch_prefetch`` requests
+outstanding (more are rejected as "flood"), every send is non-blocking, and a connection whose pipe is
+full (it asks and does not read) loses all its requests instead of stalling the loop.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -28,6 +34,7 @@ from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
+from disastervc.common.wire.bounds import TrajectoryBounds, with_frame_cap
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_request_schema, trajectory_schema
 from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
@@ -64,27 +71,38 @@ def held_batch_ids(meta: dict) -> frozenset[int]:
 
 
 class ReplayService:
-    """Owns the sockets around one RepetitiveReplay; ``run(stop)`` serves until ``stop.is_set()``."""
+    """Owns the sockets around one RepetitiveReplay; ``run(stop)`` serves until ``stop.is_set()``.
+
+    ``bounds`` (:func:`~disastervc.common.wire.bounds.bounds_for_run`) are what every trajectory is
+    checked against; None (in-process tests with hand-made batches) checks dtypes, shapes and actions only.
+    """
 
     def __init__(self, cluster: ClusterConfig, capacity: int, max_uses: int, obs_shape: tuple[int, ...],
                  n_action_components: int, metrics: MetricsRegistry,
-                 action_dims: tuple[int, ...] | None = None) -> None:
+                 action_dims: tuple[int, ...] | None = None, bounds: TrajectoryBounds | None = None) -> None:
         self.cluster = cluster
         self.action_dims = action_dims
         self.obs_shape = tuple(obs_shape)
         self.n_action_components = n_action_components
+        self.bounds = bounds
+        # libzmq drops a peer that sends a larger frame before buffering it
+        pull_sockets = with_frame_cap(cluster.sockets, bounds.frame_bytes(self.obs_shape) if bounds else None)
+        request_sockets = with_frame_cap(cluster.sockets, batch_request_schema().limits.max_message_bytes)
         self.replay: RepetitiveReplay[StoredBatch] = RepetitiveReplay(capacity, max_uses)
         self.context: zmq.Context = zmq.Context.instance()
         self.keys = load_service_keys(cluster, server=True)  # None: no CURVE (every endpoint on loopback)
         self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
-        self.pull = make_socket(self.context, zmq.PULL, cluster.sockets, bind=cluster.trajectories,
+        self.pull = make_socket(self.context, zmq.PULL, pull_sockets, bind=cluster.trajectories,
                                 zmtp_heartbeat=False, security=self.keys)  # it stops reading on purpose when full
-        self.router = make_socket(self.context, zmq.ROUTER, cluster.sockets, bind=cluster.batches,
+        self.router = make_socket(self.context, zmq.ROUTER, request_sockets, bind=cluster.batches,
                                   security=self.keys)
         self.router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a vanished learner is an error, not a silent drop
         self.waiting: deque[Request] = deque()
+        self.outstanding: Counter[bytes] = Counter()  # requests waiting, per learner connection
+        self.max_outstanding = 2 * cluster.batch_prefetch  # twice what an honest learner keeps out
         self.next_batch_id = 0
-        self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components)
+        limits = bounds.decode_limits(self.obs_shape, n_action_components) if bounds else None
+        self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components, limits)
         self.request_schema = batch_request_schema()
         self.sender = sender_id("replay")
         self.seq = 0
@@ -109,6 +127,9 @@ class ReplayService:
         self.m_stale = metrics.counter("dvc_replay_stale_requests_total",
                                        "Requests dropped because their learner connection was gone.")
         self.m_waiting = metrics.gauge("dvc_replay_learner_requests_waiting", "Learner requests not yet answered.")
+        self.m_dropped_requests = metrics.counter(
+            "dvc_replay_requests_dropped_total", "Waiting requests dropped with their connection (full_pipe: it "
+            "asks and does not read; gone: it disconnected).", ("reason",))
 
     def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
         with_trajectories, requests_only = zmq.Poller(), zmq.Poller()
@@ -148,8 +169,12 @@ class ReplayService:
         try:
             message = decode(frames, self.trajectory_schema)
             batch = TrajectoryBatch.from_arrays(message.arrays)
+            if self.bounds is not None:
+                self.bounds.check_shape(batch)  # first: what follows costs time per transition
             batch.validate(self.obs_shape, self.n_action_components, self.action_dims,
                            check_finite=False)  # decode checked it against the schema
+            if self.bounds is not None:
+                self.bounds.check(batch, message.meta["actor_id"])
         except ProtocolError as exc:
             self._reject(exc.reason, exc.detail)
             return
@@ -175,13 +200,17 @@ class ReplayService:
             frames = recv_message(self.router, 0, copy=False)
             if frames is None:
                 return
-            identity, body = frames[0], frames[1:]
+            identity = bytes(getattr(frames[0], "buffer", frames[0]))
             try:
-                held = held_batch_ids(decode(body, self.request_schema).meta)
+                held = held_batch_ids(decode(frames[1:], self.request_schema).meta)
+                if self.outstanding[identity] >= self.max_outstanding:
+                    raise ProtocolError("flood", f"a connection asked for more than {self.max_outstanding} "
+                                                 "batches at once (2 x cluster.batch_prefetch)")
             except ProtocolError as exc:
                 self._reject(exc.reason, exc.detail)
                 continue
-            self.waiting.append(Request(bytes(identity.buffer if hasattr(identity, "buffer") else identity), held))
+            self.waiting.append(Request(identity, held))
+            self.outstanding[identity] += 1
         self.m_waiting.set(len(self.waiting))
 
     def _answer_requests(self) -> None:
@@ -214,15 +243,32 @@ class ReplayService:
         request it went to (None if none) and whether it went as a repeat of a batch that learner holds."""
         while self.waiting:
             request = self.waiting.popleft()
+            self._forget_one(request.identity)
             repeat = stored.batch_id in request.held
             try:
-                if send_message(self.router, [request.identity, *self._frames_for(stored, use, repeat)]):
+                if send_message(self.router, [request.identity, *self._frames_for(stored, use, repeat)], zmq.NOBLOCK):
                     return request, repeat
+                self._drop_connection(request.identity, "full_pipe")  # asks and does not read
             except zmq.ZMQError as exc:
                 if exc.errno != zmq.EHOSTUNREACH:
                     raise
                 self.m_stale.inc()
+                self._drop_connection(request.identity, "gone")
         return None, False
+
+    def _forget_one(self, identity: bytes) -> None:
+        self.outstanding[identity] -= 1
+        if self.outstanding[identity] <= 0:
+            del self.outstanding[identity]
+
+    def _drop_connection(self, identity: bytes, reason: str) -> None:
+        """Every waiting request of ``identity``: none of them can be answered now."""
+        dropped = self.outstanding.pop(identity, 0)
+        if dropped:
+            self.waiting = deque(request for request in self.waiting if request.identity != identity)
+        self.m_dropped_requests.labels(reason=reason).inc(dropped + 1)
+        self.rejections.warning(f"dropped-{reason}", "dropped %d waiting requests of a learner connection (%s)",
+                                dropped + 1, reason)
 
     def _next_seq(self) -> int:
         self.seq += 1
