@@ -161,3 +161,60 @@ def test_the_learners_store_is_bounded_by_what_a_request_may_list(bad):
     assert ClusterConfig.from_dict({"learner_held_batches": 256}).learner_held_batches == 256
     with pytest.raises(ConfigError, match="learner_held_batches"):
         ClusterConfig.from_dict({"learner_held_batches": bad})
+
+
+def big_batch() -> TrajectoryBatch:
+    """About 1.8 MB, so that a few fill the socket buffers of a peer that does not read."""
+    steps, sequences = 50, 4
+    return TrajectoryBatch(obs=np.zeros((steps + 1, sequences, *OBS_SHAPE), np.float32),
+                           actions=np.ones((steps, sequences, 6), np.int64),
+                           rewards=np.zeros((steps, sequences), np.float32),
+                           behaviour_logp=np.full((steps, sequences), -1.0, np.float32),
+                           dones=np.zeros((steps, sequences), bool), weight_version=np.ones(sequences, np.int64))
+
+
+def test_a_flood_of_requests_from_one_connection_is_capped_and_a_learner_still_gets_batches(replay):
+    cluster, service, context = replay
+    flooder = context.socket(zmq.DEALER)
+    flooder.connect(cluster.batches)
+    flood = 1000
+    for seq in range(1, flood + 1):
+        flooder.send_multipart(encode("batch_request", {}, {"batch_size": 6}, seq, "flooder"))
+    assert wait_until(lambda: service.m_rejected.labels(reason="flood")._value.get() == flood - service.max_outstanding,
+                      seconds=60)
+    assert len(service.waiting) == service.max_outstanding == 2 * cluster.batch_prefetch
+    learner = request(context, cluster, flood + 1)
+    assert wait_until(lambda: len(service.waiting) == service.max_outstanding + 1)
+    for seq in range(1, service.max_outstanding // 2 + 2):  # b_K = 2 uses each: the flooder's, then the learner's
+        push(context, cluster, batch(), seq=seq)
+    frames = recv_message(learner, 10_000)
+    assert frames is not None and decode(frames).kind == "batch"
+    for sock in (flooder, learner):
+        sock.close(linger=0)
+
+
+def test_a_connection_that_asks_and_never_reads_is_dropped_instead_of_stalling_the_replay(replay):
+    cluster, service, context = replay
+    silent = context.socket(zmq.DEALER)
+    silent.setsockopt(zmq.RCVHWM, 1)
+    silent.connect(cluster.batches)
+    pusher = context.socket(zmq.PUSH)
+    pusher.connect(cluster.trajectories)
+    full_pipe = service.m_dropped_requests.labels(reason="full_pipe")
+    seq = 0
+    for _ in range(200):  # ~2 MB more for it each round, until its pipe is full
+        if full_pipe._value.get() >= 1:
+            break
+        for _ in range(2):
+            seq += 1
+            silent.send_multipart(encode("batch_request", {}, {"batch_size": 6}, seq, "silent"))
+        seq += 1
+        pusher.send_multipart(encode("trajectory", big_batch().arrays(), {"actor_id": 0, "episodes": []}, seq, "actor"))
+        time.sleep(0.05)
+    assert full_pipe._value.get() >= 1
+    learner = request(context, cluster, seq + 1)  # the replay still serves a learner that reads
+    push(context, cluster, batch(), seq=seq + 2)
+    frames = recv_message(learner, 10_000)
+    assert frames is not None and decode(frames).kind == "batch"
+    for sock in (silent, pusher, learner):
+        sock.close(linger=0)
