@@ -13,6 +13,7 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 from polling import wait_for
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from disastervc.services.coordinator.cli import main
 
@@ -57,14 +58,24 @@ def test_ctrl_c_stops_every_process_evaluates_and_says_so(tmp_path: Path):
 @pytest.mark.slow
 def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
     recipe = re.search(r"^run: install\n\t(.*)$", (ROOT / "Makefile").read_text(), flags=re.M).group(1)
-    words = shlex.split(recipe.replace("$(BIN)/dvc-cluster", "dvc-cluster").replace("$(MAIN_STEPS)", "600")
+    words = shlex.split(recipe.replace("$(BIN)/dvc-cluster", "dvc-cluster").replace("$(MAIN_STEPS)", "2400")
                         .replace("city-earthquake", "tiny").replace("runs/main", str(tmp_path / "main")))
     assert words[:2] == ["dvc-cluster", "up"]
     command = [sys.executable, "-m", "disastervc.services.coordinator", *words[1:], "--eval-episodes", "1",
                "--quiet"]
+    event_files = []
     for _ in range(2):
         result = subprocess.run(command, capture_output=True, text=True, timeout=240)
         assert result.returncode == 0, result.stderr[-3000:]
+        event_files.append(len(list((tmp_path / "main" / "tb").iterdir())))
     summary = json.loads((tmp_path / "main" / "summary.json").read_text())
-    assert summary["stopped_by"] == "budget" and summary["env_steps"] >= 600
-    assert len(list((tmp_path / "main" / "tb").iterdir())) == 1  # the first run's events went with it
+    assert summary["stopped_by"] == "budget" and summary["env_steps"] >= 2400
+    assert event_files[0] == event_files[1] > 0  # the first run's events went with it
+    # TensorBoard as from dvc-train: episodes, losses and the evaluation on the env-step axis
+    accumulator = EventAccumulator(str(tmp_path / "main" / "tb"), size_guidance={"scalars": 0})
+    accumulator.Reload()
+    tags = set(accumulator.Tags()["scalars"])
+    assert {"episode/zeta", "episode/xi", "loss/total_loss", "eval/zeta", "eval/xi"} <= tags, tags
+    assert [e.step for e in accumulator.Scalars("eval/zeta")] == [summary["env_steps"]]
+    assert accumulator.Scalars("eval/zeta")[0].value == pytest.approx(summary["zeta"])
+    assert max(e.step for e in accumulator.Scalars("episode/zeta")) <= summary["env_steps"]

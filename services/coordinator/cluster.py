@@ -29,6 +29,7 @@ from disastervc.common.training.checkpoint import latest_checkpoint, load_checkp
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.progress import Progress
+from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
 from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
@@ -200,12 +201,14 @@ class ClusterRun:
         # the same field as dvc-train's summary: "budget", the signal's name, or "failed"
         summary["stopped_by"] = (stop.signal_name or "signal") if stop.is_set() else "failed" if failed else "budget"
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+        add_evaluation(self.run_dir / "tb", summary)
         return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
 
     def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
         started = time.perf_counter()
         with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress, \
-                (self.run_dir / TIMELINE_FILE).open("w") as timeline:  # this run's, as summary.json
+                (self.run_dir / TIMELINE_FILE).open("w") as timeline, \
+                ClusterCurves(self.run_dir / "tb") as curves:  # timeline.jsonl: this run's, as summary.json
             while not stop.wait(self.cluster.scrape_interval_s):
                 failed = supervisor.poll()
                 if failed:
@@ -222,6 +225,7 @@ class ClusterRun:
                             reports[spec.name] = report
                 self._write_timeline(timeline, time.perf_counter() - started, reports)
                 env_steps = self.view.count("dvc_env_steps_total")
+                curves.add(env_steps, reports, self.last_metrics_text.get("learner"))
                 self.m_env_steps.set(env_steps)
                 self.m_running.set(supervisor.running())
                 progress.update(env_steps, self.view.count("dvc_learner_updates_total"),
