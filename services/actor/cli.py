@@ -31,7 +31,7 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     try:
-        service.run(StopSignal().install(), max_env_steps=max_env_steps)
+        service.run(StopSignal(announce="stopping this actor").install(), max_env_steps=max_env_steps)
     except NoWeightsError as exc:
         log.error("%s", exc)
         metrics.stop()

@@ -13,6 +13,7 @@ and each training run under OUT/runs/.
 from __future__ import annotations
 
 import shlex
+import signal
 import sys
 import tempfile
 from pathlib import Path
@@ -101,8 +102,16 @@ def main(experiment: str, preset_name: str, out: Path | None, device: str, seed:
         raise click.UsageError(str(exc)) from None
     command = _command_line(experiment, preset_name, out, device, seed, jobs, env_steps, eval_episodes)
     click.echo(f"{command}\n", err=True)
-    result = run_experiment(experiment, preset, out, device=device, seed=seed, jobs=jobs, command=command,
-                            log=lambda line: click.echo(line, err=True), show_progress=train_progress)
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops as Ctrl-C does
+    try:
+        result = run_experiment(experiment, preset, out, device=device, seed=seed, jobs=jobs, command=command,
+                                log=lambda line: click.echo(line, err=True), show_progress=train_progress)
+    except KeyboardInterrupt:
+        click.echo(f"interrupted: no report written; the training runs so far are in {out / 'runs'} "
+                   f"(each with its checkpoints)", err=True)
+        sys.exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
     click.echo(f"{experiment} ({preset.name}): {len(result.runs)} runs in {result.wall_s:.1f} s")
     for name in ("report.md", "results.json"):
         click.echo(f"wrote {out / name}")

@@ -35,7 +35,7 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
             service = LearnerService(settings.train, settings.cluster, metrics, synchronous=synchronous)
     except (SceneError, CheckpointError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    service.run(StopSignal().install())
+    service.run(StopSignal(announce="stopping the learner: a last checkpoint, then exit").install())
     metrics.stop()
     sys.exit(0)
 

@@ -37,7 +37,7 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
                                     bounds=bounds_for_run(settings.train, settings.cluster, scene))
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    service.run(StopSignal().install())
+    service.run(StopSignal(announce="stopping the replay").install())
     metrics.stop()
     sys.exit(0)
 
