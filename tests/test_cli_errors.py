@@ -81,3 +81,17 @@ def test_a_port_in_use_is_a_one_line_error(flag: str):
     assert result.returncode == 1, result.stderr[-2000:]
     assert "Traceback" not in result.stderr
     assert f"127.0.0.1:{port} is already in use" in result.stderr and "stop the process holding it" in result.stderr
+
+
+def test_a_coordinator_metrics_port_in_use_is_a_one_line_error(tmp_path: Path):
+    with socket.socket() as holder:
+        holder.bind(("127.0.0.1", 0))
+        holder.listen()
+        port = holder.getsockname()[1]
+        result = subprocess.run([sys.executable, "-m", "disastervc.services.coordinator", "up", "--scene", "tiny",
+                                 "--metrics-port", str(port), "--run-dir", str(tmp_path / "run"), "--quiet"],
+                                capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr
+    assert f"--metrics-port {port} is already in use" in result.stderr
+    assert not (tmp_path / "run" / "processes.json").exists()  # no process was started

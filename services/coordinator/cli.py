@@ -3,6 +3,7 @@ them, serve metrics, show progress, stop at the budget or on Ctrl-C / SIGTERM, a
 
 from __future__ import annotations
 
+import errno
 import sys
 from pathlib import Path
 from typing import Any
@@ -86,6 +87,18 @@ def stopping_signal(run: ClusterRun) -> StopSignal:
                                f"and writing summary.json")
 
 
+def run_cluster(run: ClusterRun) -> RunResult:
+    """The run under the one signal policy; a --metrics-port another process holds is a one-line error
+    (the coordinator serves it before it starts any process)."""
+    try:
+        return run.run(stopping_signal(run).install())
+    except OSError as exc:
+        if exc.errno != errno.EADDRINUSE or not run.metrics_port:
+            raise
+        raise click.ClickException(f"--metrics-port {run.metrics_port} is already in use: pick another port "
+                                   f"(0, the default, picks a free one) or stop the process holding it") from None
+
+
 def report_and_exit(result: RunResult) -> None:
     summary = result.summary
     click.echo(f"run directory: {result.run_dir}")
@@ -109,7 +122,7 @@ def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet
     """Train with separate replay, learner and actor processes, on this host or on the [[cluster.hosts]] of
     the config (started over SSH)."""
     run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
-    report_and_exit(run.run(stopping_signal(run).install()))
+    report_and_exit(run_cluster(run))
 
 
 @main.command()
@@ -125,7 +138,7 @@ def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, qu
     run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
     injector = FaultInjector(run.run_dir, targets=targets, warmup_s=warmup_s, interval_s=interval_s)
     injector.start()
-    result = run.run(stopping_signal(run).install())
+    result = run_cluster(run)
     injector.stop()
     report = chaos_report(injector.injections, result.summary)
     (result.run_dir / "chaos.md").write_text(report + "\n")
