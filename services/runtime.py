@@ -65,7 +65,9 @@ def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster
 
 
 class StopSignal:
-    """Set by SIGTERM or SIGINT; services poll ``is_set()`` in their loops and shut down cleanly.
+    """Set by SIGTERM, SIGINT or SIGHUP (the terminal or SSH session went away); services poll
+    ``is_set()`` in their loops and shut down cleanly. SIGHUP is left alone where it is ignored
+    (``nohup``), so a run started that way outlives its terminal as asked.
 
     The one signal policy of every command: the first signal asks the loop to stop (a trainer then
     checkpoints, evaluates and writes its summary with ``stopped_by``), and ``announce`` is printed at
@@ -81,6 +83,8 @@ class StopSignal:
     def install(self) -> StopSignal:
         for number in (signal.SIGTERM, signal.SIGINT):
             signal.signal(number, self._handle)
+        if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
+            signal.signal(signal.SIGHUP, self._handle)
         return self
 
     def _handle(self, number: int, _frame: object) -> None:

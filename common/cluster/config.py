@@ -13,6 +13,7 @@ Every socket uses CURVE (encryption plus allow-listed client keys, see
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -84,6 +85,9 @@ class ClusterConfig:
     """First delay before a restart; doubles on each further restart of the same process."""
     stop_timeout_s: float = 8.0
     """SIGTERM, then SIGKILL after this long: every process is gone within it."""
+    stall_timeout_s: float = 300.0
+    """The coordinator fails a run whose env steps have not moved for this long (every actor blocked:
+    a replay gone for good, a learner that takes nothing), instead of waiting forever."""
     scrape_interval_s: float = 1.0
     """How often the coordinator reads its processes' metrics for progress and the budget."""
     metrics_host: str = "127.0.0.1"
@@ -113,9 +117,10 @@ class ClusterConfig:
         check_curve_settings(self)
         check_hosts(self)  # hosts, ports, and CURVE on the endpoints a multi-host run really binds
         for name in ("republish_interval_s", "weights_wait_s", "restart_backoff_s", "stop_timeout_s",
-                     "scrape_interval_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"cluster.{name} must be > 0, got {getattr(self, name)!r}")
+                     "scrape_interval_s", "stall_timeout_s"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
+                raise ValueError(f"cluster.{name} must be a finite number of seconds > 0, got {value!r}")
         at_least_one = ("batch_prefetch", "actor_threads")
         for name in ("batch_prefetch", "restart_budget", "base_metrics_port", "actor_threads", "learner_threads",
                      "max_trajectory_sequences"):

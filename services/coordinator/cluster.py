@@ -32,7 +32,7 @@ from disastervc.common.training.progress import Progress
 from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
-from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
+from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
 
 log = logging.getLogger(__name__)
 STOP_ORDER = ("actor", "learner", "replay")
@@ -90,6 +90,10 @@ def loadable_config(train: TrainConfig, cluster: ClusterConfig) -> dict[str, Any
     return {"train": {k: v for k, v in values.items() if k not in ("algo_overrides", "sim_params")},
             "algo": train.algo_overrides, "sim": {**train.sim_params, "service_radius_m": radius_m},
             "cluster": cluster.to_dict()}
+
+
+STALLED = "stalled"
+"""What a run lists as failed when its env steps stopped moving (see ClusterConfig.stall_timeout_s)."""
 
 
 @dataclass
@@ -205,7 +209,10 @@ class ClusterRun:
         return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
 
     def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
+        """Supervise until the env-step budget, a stop signal, a process out of restarts (its name is
+        returned) or env steps that stopped moving (``STALLED`` is returned)."""
         started = time.perf_counter()
+        watchdog = StallWatchdog(self.cluster.stall_timeout_s)
         with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress, \
                 (self.run_dir / TIMELINE_FILE).open("w") as timeline, \
                 ClusterCurves(self.run_dir / "tb") as curves:  # timeline.jsonl: this run's, as summary.json
@@ -233,6 +240,10 @@ class ClusterRun:
                 if env_steps >= self.train.total_env_steps:
                     log.info("env-step budget reached (%d)", env_steps)
                     return []
+                if watchdog.stalled(env_steps):
+                    log.error("env steps have stayed at %d for %g s (cluster.stall_timeout_s): stopping the run",
+                              env_steps, watchdog.timeout_s)
+                    return [STALLED]
         return []
 
     def _write_timeline(self, timeline: TextIO, wall_s: float, reports: dict[str, dict[str, float]]) -> None:

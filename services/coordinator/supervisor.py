@@ -7,23 +7,52 @@ A process on another host is its local ``ssh`` child (``ProcessSpec.remote``): i
 through the SSH session, by the lines ``TERM`` / ``KILL`` on its stdin that the remote wrapper
 (:data:`disastervc.services.coordinator.hosts.REMOTE_WRAPPER`) turns into signals; killing the
 local ssh closes that stdin, and the wrapper then stops the remote process too.
+
+Children die with the coordinator: each asks the kernel (Linux ``PR_SET_PDEATHSIG``) for a SIGTERM
+when the coordinator goes, however it goes (kill -9 included), so no service is left running under
+PID 1. A replay or learner that exits while the run goes on, even with status 0 (a SIGTERM from
+someone else), is restarted like a crashed one; only an actor may finish on its own.
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import json
 import logging
 import os
 import signal
 import subprocess
+import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
 log = logging.getLogger(__name__)
 REMOTE_KILL_WAIT_S = 2.0
 """After asking a remote process to SIGKILL, how long its ssh gets to report the exit."""
+PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+FINISHING_SERVICES = frozenset({"actor"})
+"""Services that may exit 0 on their own (an actor that reached --max-env-steps); any other exit of a
+replay or learner while the run goes on is restarted."""
+
+
+def parent_death_signal() -> Callable[[], None] | None:
+    """A ``preexec_fn`` that has the kernel SIGTERM the child when this process (strictly: the thread
+    that starts it) dies; None off Linux. libc is resolved here, before any fork: dlopen in a child
+    forked from a threaded parent can deadlock."""
+    if not sys.platform.startswith("linux"):
+        return None
+    prctl = ctypes.CDLL(None, use_errno=True).prctl
+    parent = os.getpid()
+
+    def arm() -> None:
+        if prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+            os._exit(126)
+        if os.getppid() != parent:  # the coordinator died before the call: no signal will come
+            os._exit(125)
+    return arm
 
 
 @dataclass(frozen=True)
@@ -56,6 +85,27 @@ class ManagedProcess:
     """Exited 0 on its own (e.g. an actor that reached --max-env-steps): not restarted."""
 
 
+class StallWatchdog:
+    """Says when a count (the run's env steps) has not moved for ``timeout_s``: a run whose actors are
+    all blocked (a replay gone for good, a learner that takes nothing) fails instead of waiting forever."""
+
+    def __init__(self, timeout_s: float, clock: Callable[[], float] = time.monotonic) -> None:
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+        self.timeout_s = timeout_s
+        self._clock = clock
+        self._count = 0.0  # env steps start at 0: a run that never steps stalls from its start
+        self._moved_at = clock()
+
+    def stalled(self, count: float) -> bool:
+        """Record the count now; whether it has stayed the same for ``timeout_s``."""
+        now = self._clock()
+        if count != self._count:
+            self._count, self._moved_at = count, now
+            return False
+        return now - self._moved_at >= self.timeout_s
+
+
 class Supervisor:
     """Starts the processes of ``specs``; ``poll()`` restarts crashed ones; ``stop()`` ends them all."""
 
@@ -66,6 +116,7 @@ class Supervisor:
         self.restart_budget = restart_budget
         self.restart_backoff_s = restart_backoff_s
         self.on_restart = on_restart
+        self._arm_child = parent_death_signal()
 
     def start_all(self) -> None:
         for managed in self.processes.values():
@@ -79,7 +130,7 @@ class Supervisor:
             # a remote process's stdin is the control channel of its wrapper (TERM / KILL, EOF)
             managed.popen = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
                                              stdin=subprocess.PIPE if spec.remote else subprocess.DEVNULL,
-                                             start_new_session=True, cwd=spec.cwd,
+                                             start_new_session=True, cwd=spec.cwd, preexec_fn=self._arm_child,
                                              env={**os.environ, "PYTHONUNBUFFERED": "1"})
         managed.restart_at = None
         managed.pids.append(managed.popen.pid)
@@ -110,7 +161,7 @@ class Supervisor:
             if code is not None and managed.restart_at is None:
                 managed.exit_codes.append(code)
                 self._close_control(managed)
-                if code == 0:
+                if code == 0 and managed.spec.service in FINISHING_SERVICES:
                     managed.finished = True
                     continue
                 if managed.restarts >= self.restart_budget:
@@ -118,7 +169,8 @@ class Supervisor:
                     continue
                 delay = self.restart_backoff_s * 2 ** managed.restarts
                 managed.restart_at = now + delay
-                log.warning("%s exited with %d; restart %d/%d in %.1f s", managed.spec.name, code,
+                why = " while the run goes on" if code == 0 else ""
+                log.warning("%s exited with %d%s; restart %d/%d in %.1f s", managed.spec.name, code, why,
                             managed.restarts + 1, self.restart_budget, delay)
             if managed.restart_at is not None and now >= managed.restart_at:
                 managed.restarts += 1

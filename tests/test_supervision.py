@@ -1,0 +1,137 @@
+"""Supervision: children die with their coordinator (kill -9 included), SIGHUP stops it cleanly, a
+replay or learner that exits 0 while the run goes on is restarted, and a run whose env steps stop
+moving is failed by the watchdog."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from disastervc.common.cluster.config import ClusterConfig
+from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
+
+COORDINATOR = """
+import sys
+from pathlib import Path
+from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
+from disastervc.services.runtime import StopSignal
+
+folder = Path(sys.argv[1])
+sleeper = (sys.executable, "-c", "import time; time.sleep(120)")
+specs = [ProcessSpec(name, service, sleeper, folder / f"{name}.stdout", 0)
+         for name, service in (("replay", "replay"), ("actor0", "actor"))]
+stop = StopSignal().install()
+supervisor = Supervisor(specs, restart_budget=0, restart_backoff_s=1.0, pid_file=folder / "processes.json")
+supervisor.start_all()
+while not stop.wait(0.1):
+    supervisor.poll()
+supervisor.stop(("actor", "replay"), timeout_s=5.0)
+print("stopped by", stop.signal_name, flush=True)
+"""
+
+
+def alive(pid: int) -> bool:
+    """Running (a zombie waiting for a reaper counts as gone)."""
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return False
+    return state != "Z"
+
+
+def wait_for(predicate, seconds: float) -> bool:
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.1)
+    return predicate()
+
+
+@pytest.fixture
+def coordinator(tmp_path: Path):
+    """A coordinator process supervising a replay and an actor (sleepers); yields it and their pids."""
+    script = tmp_path / "coordinator.py"
+    script.write_text(COORDINATOR)
+    process = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    pid_file = tmp_path / "processes.json"
+    children: list[int] = []
+    try:
+        def pids() -> list[int | None]:
+            return [entry["pid"] for entry in json.loads(pid_file.read_text()).values()] if pid_file.is_file() else []
+
+        assert wait_for(lambda: len(pids()) == 2 and None not in pids(), 60)
+        children = [pid for pid in pids() if pid is not None]
+        assert all(alive(pid) for pid in children)
+        yield process, children
+    finally:
+        if process.poll() is None:
+            process.kill()
+        process.communicate(timeout=30)
+        for pid in children:  # left over only where the test failed
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
+
+
+def test_children_die_when_the_coordinator_is_killed(coordinator):
+    process, children = coordinator
+    process.kill()  # kill -9: no handler runs, no cleanup
+    process.wait(timeout=30)
+    assert wait_for(lambda: not any(alive(pid) for pid in children), 20), "children outlived their coordinator"
+
+
+def test_sighup_stops_the_coordinator_like_sigterm(coordinator):
+    process, children = coordinator
+    process.send_signal(signal.SIGHUP)  # the terminal or SSH session went away
+    out, _ = process.communicate(timeout=30)
+    assert process.returncode == 0 and "stopped by SIGHUP" in out
+    assert not any(alive(pid) for pid in children)
+
+
+def test_a_replay_that_exits_0_while_the_run_goes_on_is_restarted(tmp_path: Path):
+    quits = (sys.executable, "-c", "pass")
+    specs = [ProcessSpec("replay", "replay", quits, tmp_path / "replay.stdout", 0),
+             ProcessSpec("actor0", "actor", quits, tmp_path / "actor0.stdout", 0)]
+    supervisor = Supervisor(specs, restart_budget=2, restart_backoff_s=0.05)
+    supervisor.start_all()
+    failed: list[str] = []
+    for _ in range(600):  # bounded: 60 s
+        failed = supervisor.poll()
+        if failed:
+            break
+        time.sleep(0.1)
+    replay, actor = supervisor.processes["replay"], supervisor.processes["actor0"]
+    assert failed == ["replay"]  # restarted within its budget, then failed: never left stopped unnoticed
+    assert replay.restarts == 2 and replay.exit_codes == [0, 0, 0] and len(replay.pids) == 3
+    assert actor.finished and actor.restarts == 0  # an actor may finish on its own
+    supervisor.stop(("actor", "replay"), timeout_s=5.0)
+
+
+def test_the_watchdog_fails_a_run_whose_env_steps_stop_moving():
+    now = [0.0]
+    watchdog = StallWatchdog(30.0, clock=lambda: now[0])
+    assert not watchdog.stalled(0)
+    now[0] = 29.0
+    assert not watchdog.stalled(0)
+    now[0] = 30.0
+    assert watchdog.stalled(0)  # never stepped since the start
+    assert not watchdog.stalled(150)
+    now[0] = 59.0
+    assert not watchdog.stalled(150)
+    now[0] = 60.5
+    assert watchdog.stalled(150)
+    with pytest.raises(ValueError, match="timeout_s must be > 0"):
+        StallWatchdog(0.0)
+    assert ClusterConfig(stall_timeout_s=12.5).stall_timeout_s == 12.5
+    for bad in (0.0, float("inf"), True):
+        with pytest.raises(ValueError, match="cluster.stall_timeout_s must be a finite number of seconds > 0"):
+            ClusterConfig(stall_timeout_s=bad)
+    with pytest.raises(ValueError, match="cluster.republish_interval_s must be a finite number"):
+        ClusterConfig(republish_interval_s=float("inf"))
