@@ -15,6 +15,7 @@ from click.testing import CliRunner
 from polling import wait_for
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from disastervc.common.training.summary import SUMMARY_KEYS
 from disastervc.services.coordinator.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -70,6 +71,8 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
         event_files.append(len(list((tmp_path / "main" / "tb").iterdir())))
     summary = json.loads((tmp_path / "main" / "summary.json").read_text())
     assert summary["stopped_by"] == "budget" and summary["env_steps"] >= 2400
+    assert set(SUMMARY_KEYS) <= set(summary)  # the schema dvc-train writes too
+    assert summary["evaluation"]["episodes"] == 1 and summary["evaluation"]["zeta"] == summary["zeta"]
     assert event_files[0] == event_files[1] > 0  # the first run's events went with it
     # TensorBoard as from dvc-train: episodes, losses and the evaluation on the env-step axis
     accumulator = EventAccumulator(str(tmp_path / "main" / "tb"), size_guidance={"scalars": 0})

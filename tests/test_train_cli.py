@@ -14,6 +14,7 @@ from polling import wait_for
 
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
 from disastervc.common.training.run_dir import RunDirError, claim_run_dir
+from disastervc.common.training.summary import SUMMARY_KEYS
 from disastervc.services.trainer.cli import main
 
 TINY = ("--scene", "tiny", "--eval-episodes", "1", "--quiet", "--actors", "1")
@@ -45,6 +46,10 @@ def test_a_second_run_into_the_same_folder_is_refused_until_told(tmp_path: Path)
     assert replaced.exit_code == 0, replaced.output
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["env_steps"] == first["env_steps"] and summary["stopped_by"] == "budget"
+    assert set(SUMMARY_KEYS) <= set(summary)  # the schema dvc-cluster up writes too
+    assert summary["checkpoint"] == str(run_dir.resolve() / "checkpoints" / "latest.pth")
+    assert summary["evaluation"]["episodes"] == 1 and summary["evaluation"]["greedy"] is False
+    assert summary["evaluation"]["zeta"] == summary["zeta"] and summary["scene"] == "tiny"
     assert len(list((run_dir / "tb").iterdir())) == 1, "the replaced run's TensorBoard events are gone"
 
 

@@ -27,6 +27,7 @@ from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
+from disastervc.common.training.summary import evaluation_record
 
 log = logging.getLogger(__name__)
 
@@ -52,12 +53,20 @@ class TrainSummary:
     training_episodes: dict[str, float]
     stopped_by: str = "budget"
     """"budget" when the env-step budget was reached, else the signal that stopped the run (SIGINT...)."""
+    algo: str = ""
+    scene: str = ""
+    run_dir: str = ""
+    checkpoint: str | None = None
+    eval_episodes: int = 0
 
     def to_dict(self) -> dict[str, Any]:
-        return {"env_steps": self.env_steps, "updates": self.updates, "episodes": self.episodes,
-                "weight_version": self.weight_version, "wall_s": self.wall_s, "stopped_by": self.stopped_by,
-                **self.evaluation,
-                "evaluation": self.evaluation, "training_episodes": self.training_episodes}
+        """The keys of ``disastervc.common.training.summary.SUMMARY_KEYS`` (as dvc-cluster up writes
+        them), the evaluation's metrics at the top level too, and the recent training episodes' means."""
+        return {"algo": self.algo, "scene": self.scene, "run_dir": self.run_dir, "env_steps": self.env_steps,
+                "updates": self.updates, "episodes": self.episodes, "weight_version": self.weight_version,
+                "wall_s": self.wall_s, "stopped_by": self.stopped_by, "checkpoint": self.checkpoint,
+                **self.evaluation, "evaluation": evaluation_record(self.evaluation, self.eval_episodes),
+                "training_episodes": self.training_episodes}
 
 
 def replay_for(config: AlgoConfig) -> RepetitiveReplay:
@@ -134,6 +143,7 @@ class SerialTrainer:
                     last_checkpoint = self.learner.updates
             stopped_by = (stop.signal_name or "signal") if stop is not None and stop.is_set() else "budget"
             log.info("%s at %d env steps: checkpoint %s", stopped_by, self.env_steps, self.checkpoint())
+            latest = self.run_dir.resolve() / "checkpoints" / "latest.pth"
             try:
                 evaluation = self._evaluate()
             except KeyboardInterrupt:
@@ -143,7 +153,9 @@ class SerialTrainer:
         summary = TrainSummary(env_steps=self.env_steps, updates=self.learner.updates,
                                episodes=self.tracker.episodes, weight_version=self.workers[0].policy.version,
                                wall_s=time.perf_counter() - started, evaluation=evaluation,
-                               training_episodes=self.tracker.means(), stopped_by=stopped_by)
+                               training_episodes=self.tracker.means(), stopped_by=stopped_by,
+                               algo=self.config.algo, scene=self.config.scene, run_dir=str(self.run_dir.resolve()),
+                               checkpoint=str(latest), eval_episodes=self.config.eval_episodes)
         (self.run_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n")
         return summary
 

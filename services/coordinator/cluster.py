@@ -29,6 +29,7 @@ from disastervc.common.training.checkpoint import latest_checkpoint, load_checkp
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.progress import Progress
+from disastervc.common.training.summary import evaluation_record
 from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
@@ -272,7 +273,7 @@ class ClusterRun:
             "replay_batches_dropped": view.count("dvc_replay_batches_dropped_total"),
             "replay_batches_served": view.count("dvc_replay_batches_served_total"),
             "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},
-            "failed": failed, "last_training_episode": view.latest_episode,
+            "failed": failed, "last_training_episode": view.latest_episode, "checkpoint": None, "evaluation": {},
         }
         summary["processes"] = self._process_report(supervisor)
         if self.cluster.hosts:
@@ -324,5 +325,5 @@ class ClusterRun:
             evaluation = evaluate_policy(policy, load_scene(self.train.scene), self.train.eval_episodes,
                                          self.train.sim_params)
             result.update(evaluation)
-            result["evaluation"] = {"episodes": self.train.eval_episodes, "greedy": False, **evaluation}
+            result["evaluation"] = evaluation_record(evaluation, self.train.eval_episodes)
         return result
