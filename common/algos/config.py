@@ -117,6 +117,9 @@ class AlgoConfig:
     longest move (100 m)."""
     ego_pool_cubes: int = 5
     """``ego`` only: the global view's squares are this many cubes wide (5 = 100 m)."""
+    ego_channels: tuple[int, int] = (16, 32)
+    """``ego`` only: channels of the global view's and of the local crop's two convolutions. Ours, sized
+    so that a transition's forward and backward pass costs about a millisecond on one CPU core."""
 
     def __post_init__(self) -> None:
         if self.name not in ALGO_NAMES:
@@ -168,7 +171,7 @@ class AlgoConfig:
                              f"{max(1, round(self.batch_size / self.unroll_length)) * self.unroll_length}")
 
     def _check_shapes(self) -> None:
-        for key, value, size in (("conv_channels", self.conv_channels, 2),
+        for key, value, size in (("conv_channels", self.conv_channels, 2), ("ego_channels", self.ego_channels, 2),
                                  ("attention_grid", self.attention_grid, 3)):
             if len(value) != size or not all(isinstance(v, int) and v >= 1 for v in value):
                 raise ValueError(f"{key} must be {size} integers >= 1, got {value!r}")
@@ -200,7 +203,7 @@ class AlgoConfig:
         unknown = sorted(set(values) - valid)
         if unknown:
             raise ValueError(f"unknown AlgoConfig fields {unknown}; valid: {sorted(valid)}")
-        fixed: dict[str, Any] = {k: tuple(v) if k in ("conv_channels", "attention_grid") else v
+        fixed: dict[str, Any] = {k: tuple(v) if k in ("conv_channels", "attention_grid", "ego_channels") else v
                                  for k, v in values.items()}
         return cls(**fixed)
 

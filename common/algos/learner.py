@@ -119,11 +119,11 @@ class Learner:
     def update(self, batch: TrajectoryBatch, first_use: bool = True) -> LearnerStats:
         """One gradient step on ``batch`` (Algorithm 2, lines 6-9), then the target sync every t_tar.
 
-        ``batch`` is trusted: in-process batches come from a RolloutWorker, and the services run
-        ``TrajectoryBatch.validate`` on what arrives from the wire before it gets here (once, not once
         ``first_use``: whether this is the batch's first use; only then are its returns folded into the
         return normaliser, so a batch replayed b_K times by the RER counts once, like a fresh one.
 
+        ``batch`` is trusted: in-process batches come from a RolloutWorker, and the services run
+        ``TrajectoryBatch.validate`` on what arrives from the wire before it gets here (once, not once
         per use of a replayed batch)."""
         data = {name: _tensor(array).to(self.device) for name, array in batch.arrays().items()}
         T, B = batch.unroll_length, batch.n_sequences
@@ -148,8 +148,9 @@ class Learner:
                 first_use: bool) -> tuple[losses.LossTerms, PolicyTerms]:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
         self.model.train()
-        online = self.model(obs_flat, compute_pc=False)
-        target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online)
+        prepared = self.model.prepare(obs_flat)  # once for the online and the target network
+        online = self.model(obs_flat, compute_pc=False, prepared=prepared)  # type: ignore[arg-type]
+        target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online, prepared)
         logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
         values = online.value.reshape(T + 1, B)
         policy_actions = self.layout.policy_actions(data["actions"], self.n_uvs)
@@ -176,7 +177,7 @@ class Learner:
                                 entropy=losses.entropy_bonus(logits, self.layout.dims), pixel_control=pc_loss), terms
 
     @torch.no_grad()
-    def _target_outputs(self, obs_flat: torch.Tensor, online: ModelOutput
+    def _target_outputs(self, obs_flat: torch.Tensor, online: ModelOutput, prepared: Any
                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """pi_tar's logits (N, U, sum dims) and the PC bootstrap max_a Q (N, U, z, x, y) of every
         observation: the target network's, or without one the online network's, detached."""
@@ -184,7 +185,7 @@ class Learner:
             model, logits, hidden = self.model, online.logits.detach(), online.hidden
         else:
             model = self.target_model
-            target = model(obs_flat, compute_pc=False)
+            target = model(obs_flat, compute_pc=False, prepared=prepared)
             logits, hidden = target.logits, target.hidden
         head = model.pixel_control
         return logits, None if head is None else head.max_q(hidden)
@@ -227,10 +228,15 @@ class Learner:
         self._stamp_return_scale()
         return {name: t.detach().cpu().numpy().copy() for name, t in self.model.state_dict().items()}
 
+    def _stamp_return_scale(self) -> None:
+        scale = self.return_scale.scale if self.config.reward_normalization else 1.0
+        self.model.return_scale.fill_(scale)
+
     # -- checkpoints ----------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """Everything to resume: tensors, numbers, strings, lists and dicts only, so that
         ``torch.load(path, weights_only=True)`` reads it back."""
+        self._stamp_return_scale()
         return {
             "format": CHECKPOINT_FORMAT, "config_name": self.config.name, "config": self.config.to_dict(),
             "obs_shape": list(self.obs_shape), "n_uvs": self.n_uvs, "action_dims": list(self.action_dims),
@@ -238,15 +244,10 @@ class Learner:
             "target": None if self.target_model is None else self.target_model.state_dict(),
             "optimizer": self.optimizer.state_dict(),
             "return_scale": self.return_scale.state_dict(),
-    def _stamp_return_scale(self) -> None:
-        scale = self.return_scale.scale if self.config.reward_normalization else 1.0
-        self.model.return_scale.fill_(scale)
-
             "counters": {"updates": self.updates, "weight_version": self.weight_version,
                          "target_synced_at": self.target_synced_at, "published_at": self.published_at},
         }
 
-        self._stamp_return_scale()
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore :meth:`state_dict` output; a checkpoint of another algorithm or shape raises ValueError."""
         check_checkpoint_format(state)

@@ -13,7 +13,8 @@ reached held-out accuracies near chance. Here the same observation (2, Z, X, Y) 
    2D convolutions (kernel 3, the second with stride 2).
 3. A **global view centred on the UV**: the grid pooled over heights into ``ego_pool_cubes``-cube
    squares (100 m), with channels data, obstacle share and other UVs, cropped to a window centred on
-   the UV's square that covers the whole workzone from anywhere in it, then two 2D convolutions.
+   the UV's square that covers the whole workzone from anywhere in it, then three 2D convolutions
+   (two with stride 2).
 4. Per UV, the two codes and the UV's one-hot index go through one shared layer to a UV embedding; its
    policy head scores every row of the move table (``n_polar * n_azimuth * n_distance``), with the rows
    that repeat an earlier row's move masked out (:func:`~disastervc.common.sim.physics.canonical_moves`:
@@ -62,21 +63,29 @@ def canonical_row_mask(action_dims: Sequence[int]) -> torch.Tensor:
     return torch.from_numpy(canonical == np.arange(canonical.size))
 
 
-def uv_cube_coordinates(obs: torch.Tensor, n_uvs: int) -> torch.Tensor:
+def uv_cube_coordinates(obs: torch.Tensor, n_uvs: int, columns: torch.Tensor | None = None) -> torch.Tensor:
     """(B, U, 3) int64 (z, x, y) cube of every UV, read from channel 0's markers (UV u adds 2^-u).
 
-    Only cubes whose channel 0 is neither 0 nor the obstacle value hold UVs, so only those few are
-    decoded. A UV whose marker is nowhere (impossible for an observation of the env) reads as cube
-    (0, 0, 0)."""
-    channel0 = obs[:, 0]
-    B, Z, X, Y = channel0.shape
-    flat = channel0.reshape(B, -1)
-    rows, cubes = ((flat != 0) & (flat != OBSTACLE_VALUE)).nonzero(as_tuple=True)
-    digits = uv_digits(flat[rows, cubes], n_uvs)  # (K, U)
-    found = torch.zeros((B, n_uvs), dtype=torch.int64, device=obs.device)
+    First per column (x, y): channel 0 summed over the heights is 2.0 per obstacle cube plus the
+    markers of the UVs in the column (< 2), so its remainder modulo 2 names the UVs there (exact in
+    float32 while the obstacle count and the markers fit the significand: up to 16 UVs under 16
+    heights); then the height within the UV's column. ``columns`` is ``obs[:, 0].sum(dim=1)`` where the
+    caller has it. A UV whose marker is nowhere (impossible for an observation of the env) reads as
+    cube (0, 0, 0)."""
+    B, _, Z, X, Y = obs.shape
+    columns = obs[:, 0].sum(dim=1) if columns is None else columns
+    flat = torch.remainder(columns, OBSTACLE_VALUE).reshape(B, X * Y)
+    rows, cells = flat.nonzero(as_tuple=True)
+    digits = uv_digits(flat[rows, cells], n_uvs)  # (K, U)
+    cell = torch.zeros((B, n_uvs), dtype=torch.int64, device=obs.device)
     hit_rows, hit_uvs = digits.nonzero(as_tuple=True)
-    found[rows[hit_rows], hit_uvs] = cubes[hit_rows]
-    return torch.stack([found // (X * Y), (found // Y) % X, found % Y], dim=-1)
+    cell[rows[hit_rows], hit_uvs] = cells[hit_rows]
+    x, y = cell // Y, cell % Y
+    batch = torch.arange(B, device=obs.device)[:, None]
+    column = obs[:, 0].permute(0, 2, 3, 1)[batch, x, y]  # (B, U, Z) channel 0 up each UV's column
+    own = uv_digits(column, n_uvs).diagonal(dim1=1, dim2=-1)  # (B, Z, U): UV u's digit at each height
+    z = own.to(torch.int64).argmax(dim=1)
+    return torch.stack([z, x, y], dim=-1)
 
 
 def uv_digits(channel0: torch.Tensor, n_uvs: int) -> torch.Tensor:
@@ -104,19 +113,23 @@ def crop_around(maps: torch.Tensor, centre_x: torch.Tensor, centre_y: torch.Tens
 
 
 class _Encoder(nn.Module):
-    """Two 2D convolutions (the second with stride 2), optional MHRA over the cells, a linear layer."""
+    """A 2D convolution, ``strided`` more with stride 2 (halving the map each), optional MHRA over the
+    cells of the last map, and a linear layer."""
 
-    def __init__(self, in_channels: int, channels: int, width: int, out_features: int,
+    def __init__(self, in_channels: int, channels: int, width: int, strided: int, out_features: int,
                  config: AlgoConfig) -> None:
         super().__init__()
-        self.conv1 = nn.Conv2d(in_channels, channels, kernel_size=3, padding=1)
-        self.conv2 = nn.Conv2d(channels, channels, kernel_size=3, stride=2, padding=1)
+        layers: list[nn.Module] = [nn.Conv2d(in_channels, channels, kernel_size=3, padding=1), nn.ReLU()]
+        cells = width
+        for _ in range(strided):
+            layers += [nn.Conv2d(channels, channels, kernel_size=3, stride=2, padding=1), nn.ReLU()]
+            cells = (cells - 1) // 2 + 1
+        self.convs = nn.Sequential(*layers)
         self.mhra = MHRA(channels, config.heads, config.attention_head_dim) if config.use_mhra else None
-        cells = (width - 1) // 2 + 1
         self.fc = nn.Linear(channels * cells * cells, out_features)
 
     def forward(self, maps: torch.Tensor) -> torch.Tensor:
-        features = torch.relu(self.conv2(torch.relu(self.conv1(maps))))
+        features = self.convs(maps)
         if self.mhra is not None:
             features = self.mhra(features.unsqueeze(2)).squeeze(2)  # cells as a one-deep 3D grid
         return torch.relu(self.fc(features.flatten(1)))
@@ -146,8 +159,11 @@ class EgoNet(nn.Module):
         self.global_radius = max(coarse) - 1  # the window reaches every square from any square
         width = config.fc_width
         local_width, global_width = 2 * self.radius + 1, 2 * self.global_radius + 1
-        self.local = _Encoder(LOCAL_CHANNELS * z_cubes, config.conv_channels[1], local_width, width, config)
-        self.globe = _Encoder(GLOBAL_CHANNELS, config.conv_channels[0], global_width, width // 2, config)
+        global_channels, local_channels = config.ego_channels
+        # 11 x 11 local cells -> 6 x 6; 19 x 19 global squares (city-earthquake) -> 5 x 5: attention is
+        # quadratic in cells, and over 100 cells it cost more than the rest of the network
+        self.local = _Encoder(LOCAL_CHANNELS * z_cubes, local_channels, local_width, 1, width, config)
+        self.globe = _Encoder(GLOBAL_CHANNELS, global_channels, global_width, 2, width // 2, config)
         self.embed = nn.Linear(width + width // 2 + self.n_uvs, width)
         self.policy = nn.Linear(width, self.n_moves)
         self.register_buffer("move_mask", torch.where(canonical_row_mask(self.action_dims), 0.0, MASKED_LOGIT),
@@ -164,13 +180,24 @@ class EgoNet(nn.Module):
                                                   self.n_uvs, self.n_moves)
         self.register_buffer("return_scale", torch.ones(()))
 
+    @torch.no_grad()
+    def prepare(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """What :meth:`forward` reads of ``obs``, without parameters: a learner computes it once for the
+        online and the target network."""
+        if tuple(obs.shape[1:]) != self.obs_shape:
+            raise ValueError(f"expected observations (B, {', '.join(map(str, self.obs_shape))}), "
+                             f"got {tuple(obs.shape)}")
+        return self._views(obs)
+
     def _views(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Local crops (B * U, 4 Z, W, W) and global windows (B * U, 3, G, G) of every UV.
 
         The local channels are computed on the crops (a few hundred cubes per UV), not on the grid."""
         B, _, Z, X, Y = obs.shape
         U = self.n_uvs
-        cubes = uv_cube_coordinates(obs, U)
+        columns = obs.sum(dim=2)  # (B, 2, X, Y): both channels summed over the heights
+        obstacle_cubes = torch.floor(columns[:, 0] / OBSTACLE_VALUE)  # per column; the markers add < 2
+        cubes = uv_cube_coordinates(obs, U, columns[:, 0])
         x, y = cubes[..., 1], cubes[..., 2]
         crops = crop_around(obs.reshape(B, 2 * Z, X, Y), x, y, self.radius)  # (B, U, 2 Z, W, W)
         channel0, channel1 = crops[:, :, :Z], crops[:, :, Z:]
@@ -180,9 +207,8 @@ class EgoNet(nn.Module):
         others = (digits.sum(dim=-1) - itself.to(torch.int64)) > 0
         local = torch.cat([obstacle, channel1, itself.to(obs.dtype), others.to(obs.dtype)], dim=2)
         # global: squares of pool x pool cubes, summed over heights, centred on the UV's square
-        obstacle_share = (obs[:, 0] >= OBSTACLE_VALUE).to(obs.dtype).mean(dim=1)
-        squares = F.avg_pool2d(torch.stack([obs[:, 1].sum(dim=1), obstacle_share], dim=1), self.pool,
-                               ceil_mode=True, divisor_override=1)  # sums over each square
+        squares = F.avg_pool2d(torch.stack([columns[:, 1], obstacle_cubes / Z], dim=1), self.pool, ceil_mode=True,
+                               divisor_override=1)  # sums over each square
         square_x, square_y = x // self.pool, y // self.pool
         uvs = torch.zeros((B, 1, *squares.shape[2:]), dtype=obs.dtype, device=obs.device)
         rows = torch.arange(B, device=obs.device)[:, None].expand(B, U)
@@ -193,13 +219,12 @@ class EgoNet(nn.Module):
         globe[:, :, 2, centre, centre] -= 1.0  # the UV itself is not another UV
         return local.flatten(0, 1), globe.flatten(0, 1)
 
-    def forward(self, obs: torch.Tensor, compute_pc: bool = True) -> ModelOutput:
-        """obs (B, 2, Z, X, Y) -> :class:`ModelOutput` with per-move logits (B, U, A)."""
-        if tuple(obs.shape[1:]) != self.obs_shape:
-            raise ValueError(f"expected observations (B, {', '.join(map(str, self.obs_shape))}), "
-                             f"got {tuple(obs.shape)}")
+    def forward(self, obs: torch.Tensor, compute_pc: bool = True,
+                prepared: tuple[torch.Tensor, torch.Tensor] | None = None) -> ModelOutput:
+        """obs (B, 2, Z, X, Y) -> :class:`ModelOutput` with per-move logits (B, U, A); ``prepared`` is
+        :meth:`prepare` of the same ``obs`` where the caller has it."""
+        local, globe = self.prepare(obs) if prepared is None else prepared
         B, U = obs.shape[0], self.n_uvs
-        local, globe = self._views(obs)
         codes = torch.cat([self.local(local), self.globe(globe), self.uv_one_hot.repeat(B, 1)], dim=1)
         embedding = torch.relu(self.embed(codes))  # (B * U, width)
         logits = (self.policy(embedding) + self.move_mask).reshape(B, U, self.n_moves)

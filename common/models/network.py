@@ -77,8 +77,14 @@ class DisasterVCNet(nn.Module):
                                                   self.pc_grid_shape, n_uvs, self.n_pc_actions)
         self.register_buffer("return_scale", torch.ones(()))
 
-    def forward(self, obs: torch.Tensor, compute_pc: bool = True) -> ModelOutput:
-        """obs (B, 2, Z, X, Y) -> :class:`ModelOutput`; ``compute_pc=False`` skips the PC head (acting)."""
+    def prepare(self, obs: torch.Tensor) -> torch.Tensor:
+        """What :meth:`forward` reads of ``obs``: the observation itself (see EgoNet.prepare)."""
+        return obs
+
+    def forward(self, obs: torch.Tensor, compute_pc: bool = True, prepared: torch.Tensor | None = None
+                ) -> ModelOutput:
+        """obs (B, 2, Z, X, Y) -> :class:`ModelOutput`; ``compute_pc=False`` skips the PC head (acting);
+        ``prepared`` is ignored (the 3D CNN reads the observation whole)."""
         if tuple(obs.shape[1:]) != self.obs_shape:
             raise ValueError(f"expected observations (B, {', '.join(map(str, self.obs_shape))}), "
                              f"got {tuple(obs.shape)}")

@@ -195,7 +195,9 @@ class LearnerService:
         frames = encode("batch_request", {}, meta, self._next_seq(), self.sender)
         send_message(self.dealer, frames, zmq.NOBLOCK)
 
-    def _receive_batch(self, timeout_ms: int) -> TrajectoryBatch | None:
+    def _receive_batch(self, timeout_ms: int) -> tuple[TrajectoryBatch, bool] | None:
+        """The next batch and whether this is its first use (only a first use feeds the return
+        normaliser: a batch the RER replays b_K times counts once), or None."""
         assert self.dealer is not None
         frames = recv_message(self.dealer, timeout_ms, copy=False)
         if frames is None:
@@ -205,7 +207,7 @@ class LearnerService:
         finally:
             self._request_batch()  # keep the credit: one request out for every batch taken (listing it if held)
 
-    def _take_batch(self, frames: list) -> TrajectoryBatch | None:
+    def _take_batch(self, frames: list) -> tuple[TrajectoryBatch, bool] | None:
         try:
             message = decode(frames, self.schemas)
             batch_id = message.meta.get("batch_id")  # required in a batch_repeat, optional in a batch
@@ -239,7 +241,9 @@ class LearnerService:
             self.rejections.warning("invalid", "rejected a batch: %s", exc)
             return None
         self.m_batches.labels(actor=str(message.meta["actor_id"])).inc()
-        return batch
+        uses = message.arrays.get("uses")  # optional in a batch: a batch without it is fresh
+        first_use = message.kind == "batch" and (uses is None or int(uses.max(initial=1)) <= 1)
+        return batch, first_use
 
     # -- the loop -------------------------------------------------------------------------------------
     def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
@@ -266,9 +270,9 @@ class LearnerService:
         window_started, window_transitions = time.perf_counter(), 0
         while not stop.is_set():
             waited = time.perf_counter()
-            batch = self._receive_batch(timeout_ms=100)
+            received = self._receive_batch(timeout_ms=100)
             self.m_wait.inc(time.perf_counter() - waited)
-            if batch is None:
+            if received is None:
                 if heartbeat.expired():
                     log.warning("no batch for %.0f s: reconnecting to the replay at %s",
                                 heartbeat.interval_s * heartbeat.max_liveness, self.cluster.batches)
@@ -277,7 +281,8 @@ class LearnerService:
                 self._publish_if_due()
                 continue
             heartbeat.beat()
-            self._update(batch, scalars)
+            batch, first_use = received
+            self._update(batch, scalars, first_use)
             window_transitions += batch.n_transitions
             elapsed = time.perf_counter() - window_started
             if elapsed >= 5.0:
@@ -304,10 +309,10 @@ class LearnerService:
             for name, gauge in self.m_episode.items():
                 gauge.set(getattr(episode, name))
 
-    def _update(self, batch: TrajectoryBatch, scalars: ScalarWriter) -> None:
+    def _update(self, batch: TrajectoryBatch, scalars: ScalarWriter, first_use: bool = True) -> None:
         started = time.perf_counter()
         skipped = self.learner.skipped_updates
-        stats = stats_to_dict(self.learner.update(batch))
+        stats = stats_to_dict(self.learner.update(batch, first_use=first_use))
         self.m_update_s.inc(time.perf_counter() - started)
         if self.learner.skipped_updates > skipped:
             self.m_skipped.inc()
