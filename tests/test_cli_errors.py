@@ -95,3 +95,10 @@ def test_a_coordinator_metrics_port_in_use_is_a_one_line_error(tmp_path: Path):
     assert "Traceback" not in result.stderr
     assert f"--metrics-port {port} is already in use" in result.stderr
     assert not (tmp_path / "run" / "processes.json").exists()  # no process was started
+
+
+def test_a_learner_by_hand_refuses_another_runs_checkpoints(tmp_path: Path):
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "latest.pth").write_bytes(b"an earlier run's")
+    result = CliRunner().invoke(dvc_learner, ["--scene", "tiny", "--run-dir", str(tmp_path)])
+    _assert_one_line_error(result, 2, "already holds a run", "pass --resume to continue it")

@@ -29,6 +29,10 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     train_flags, cluster_flags = split_flags(flags)
     train_flags.update(device=device, resume=resume, checkpoint_every_updates=checkpoint_every_updates)
     settings = load_settings(config_file, train_flags, cluster_flags)
+    held = Path(settings.train.run_dir) / "checkpoints" / "latest.pth"
+    if held.is_file() and not settings.train.resume:  # its checkpoints would mix with this run's
+        raise click.UsageError(f"--run-dir {settings.train.run_dir} already holds a run ({held}): pass --resume "
+                               f"to continue it, or choose another --run-dir")
     log, metrics = start_process("learner", log_file, metrics_port, settings.cluster.metrics_host)
     try:
         with binding_endpoints():
