@@ -96,7 +96,7 @@ def test_truncated_episodes_bootstrap_from_their_final_state():
     bootstrap = np.zeros_like(env_rewards)
     bootstrap[3] = config.gamma * policy.value_in_reward_units(seen[3][2])
     assert np.abs(bootstrap[3]).min() > 0
-    np.testing.assert_allclose(batch.rewards, env_rewards + bootstrap, rtol=1e-6)
+    np.testing.assert_allclose(batch.rewards, env_rewards + bootstrap, rtol=1e-5)  # float32 sums
     assert batch.dones[3].all() and not batch.dones[[0, 1, 2, 4, 5]].any()
     # the final observation is the one a single env shows after its last slot
     single = DisasterSimEnv("tiny", T=4)
