@@ -95,7 +95,8 @@ def test_learned_algorithms_get_their_checkpoint_device_and_options(tmp_path: Pa
 @pytest.mark.parametrize("args, fragments", [
     (["--algo", "nope", "--scene", "tiny"], ["unknown algorithm 'nope'", "random", "sp-ga"]),
     (["--algo", "sp-ga", "--scene", "no-such-scene"], ["--scene", "not a bundled scene"]),
-    (["--algo", "random", "--scene", "tiny", "--param", "warp=9"], ["--param", "unknown parameter 'warp'"]),
+    (["--algo", "random", "--scene", "tiny", "--param", "warp=9"], ["--param warp: no such simulator parameter"]),
+    (["--algo", "random", "--scene", "tiny", "--param", "snr0=9"], ["--param snr0", "did you mean snr0_db?"]),
     (["--algo", "random", "--scene", "tiny", "--param", "T=0"], ["--param", "T must be at least 1"]),
     (["--algo", "random", "--scene", "tiny", "--param", "T"], ["expected KEY=VALUE"]),
     (["--algo", "sp-ga", "--scene", "tiny", "--policy-option", "generations=-2"], ["generations"]),

@@ -32,7 +32,7 @@ from disastervc.common.evaluation import (
 )
 from disastervc.common.sim.scene import Scene, SceneError, load_scene
 from disastervc.common.training.learned_policies import register_learned_policies
-from disastervc.common.training.settings import check_device
+from disastervc.common.training.settings import check_device, check_sim_names
 from disastervc.services.options import version_option
 
 
@@ -52,6 +52,10 @@ def parse_assignments(pairs: tuple[str, ...], option: str) -> dict[str, Any]:
 
 
 def _load_scene_and_params(scene_name: str, overrides: Mapping[str, Any]) -> Scene:
+    try:
+        check_sim_names(dict(overrides), "--param")  # names the nearest known parameter
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from None
     try:
         scene = load_scene(scene_name)
     except SceneError as exc:
