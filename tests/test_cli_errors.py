@@ -102,3 +102,15 @@ def test_a_learner_by_hand_refuses_another_runs_checkpoints(tmp_path: Path):
     (tmp_path / "checkpoints" / "latest.pth").write_bytes(b"an earlier run's")
     result = CliRunner().invoke(dvc_learner, ["--scene", "tiny", "--run-dir", str(tmp_path)])
     _assert_one_line_error(result, 2, "already holds a run", "pass --resume to continue it")
+
+
+def test_check_device_with_cuda_takes_the_gpus_there_are(monkeypatch):
+    from disastervc.common.config.loader import ConfigError
+    from disastervc.common.training.settings import check_device
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 2)
+    for device in ("cpu", "cuda", "cuda:0", "cuda:1"):
+        check_device(device)
+    with pytest.raises(ConfigError, match=r"--device cuda:2: this machine has 2 CUDA device\(s\), cuda:0 to cuda:1"):
+        check_device("cuda:2")
