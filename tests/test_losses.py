@@ -216,3 +216,21 @@ def test_total_loss_weights_the_terms():
     terms = LossTerms(policy=torch.tensor(1.0), value=torch.tensor(4.0), entropy=torch.tensor(3.0),
                       pixel_control=torch.tensor(0.5))
     assert float(total_loss(terms, config)) == pytest.approx(1.0 + 1.0 - 0.3 + 1.0)
+
+
+@pytest.mark.parametrize("surrogate", ["gae-vtrace-clip", "vtrace", "nstep"])
+def test_normalized_advantages_make_the_policy_term_blind_to_the_reward_scale(surrogate):
+    from disastervc.common.algos.objectives import policy_terms
+
+    torch.manual_seed(0)
+    T, B = 6, 4
+    learner_logp, behaviour_logp, target_logp = (-torch.rand(T, B) for _ in range(3))
+    rewards, discounts, values = torch.randn(T, B), torch.full((T, B), 0.9), torch.zeros(T + 1, B)
+
+    def loss(scale: float, normalize: bool) -> float:
+        config = make_algo_config("drl-disastervc", surrogate=surrogate, normalize_advantages=normalize)
+        return float(policy_terms(config, learner_logp, behaviour_logp, target_logp, rewards * scale, discounts,
+                                  values).policy_loss)
+
+    assert loss(10.0, True) == pytest.approx(loss(1.0, True), rel=1e-5)
+    assert loss(10.0, False) == pytest.approx(10 * loss(1.0, False), rel=1e-5)

@@ -66,6 +66,10 @@ class AlgoConfig:
     surrogate: str = "gae-vtrace-clip"
     """Policy/value objective: ``"gae-vtrace-clip"`` (eqs 10-12), ``"vtrace"`` (IMPALA, eq 1, policy
     gradient with rho-clipped weights) or ``"nstep"`` (A2C: on-policy n-step returns, no weights)."""
+    normalize_advantages: bool = False
+    """Beyond the paper: divide the policy term's advantages by their standard deviation over the batch
+    (after subtracting their mean), as PPO implementations do, so the policy's step size does not
+    follow the scale of the returns. Off by default (the paper's eq 12 uses eq 11's advantages)."""
     value_loss_weight: float = 0.5
     """Weight of eq 13 in the total loss. Ours (IMPALA's 0.5)."""
     entropy_weight: float = 0.01

@@ -31,7 +31,8 @@ def policy_terms(config: AlgoConfig, learner_logp: torch.Tensor, behaviour_logp:
     if config.surrogate == "gae-vtrace-clip":
         gae = vtrace.gae_vtrace_advantages(target_logp - behaviour_logp, discounts, rewards, values,
                                            lam=config.lam, c_bar=config.c_bar)
-        loss = losses.clipped_target_surrogate(learner_logp, behaviour_logp, target_logp, gae.advantages,
+        advantages = normalized(gae.advantages) if config.normalize_advantages else gae.advantages
+        loss = losses.clipped_target_surrogate(learner_logp, behaviour_logp, target_logp, advantages,
                                                rho=config.rho_bar, epsilon=config.epsilon)
         with torch.no_grad():
             ratio = torch.exp(losses.target_clipped_log_ratio(learner_logp, behaviour_logp, target_logp,
@@ -43,12 +44,21 @@ def policy_terms(config: AlgoConfig, learner_logp: torch.Tensor, behaviour_logp:
     if config.surrogate == "vtrace":
         returns = vtrace.vtrace_targets(log_rhos, discounts, rewards, values, rho_bar=config.rho_bar,
                                         c_bar=config.c_bar)
-        loss = losses.policy_gradient_loss(learner_logp, returns.pg_advantages)
+        pg_advantages = normalized(returns.pg_advantages) if config.normalize_advantages else returns.pg_advantages
+        loss = losses.policy_gradient_loss(learner_logp, pg_advantages)
         clip_fraction = float((ratio > config.rho_bar).float().mean())
         return PolicyTerms(loss, returns.vs, float(ratio.mean()), clip_fraction)
     nstep = vtrace.nstep_returns(rewards, discounts, values, n_step=rewards.shape[0])
-    loss = losses.policy_gradient_loss(learner_logp, nstep - values[:-1])
+    advantages = nstep - values[:-1]
+    loss = losses.policy_gradient_loss(learner_logp, normalized(advantages) if config.normalize_advantages
+                                       else advantages)
     return PolicyTerms(loss, nstep, float(ratio.mean()), 0.0)
+
+
+def normalized(advantages: torch.Tensor) -> torch.Tensor:
+    """(A - mean A) / (std A + 1e-8) over the whole batch, detached (``normalize_advantages``)."""
+    advantages = advantages.detach()
+    return (advantages - advantages.mean()) / (advantages.std(unbiased=False) + 1e-8)
 
 
 def pixel_control_term(config: AlgoConfig, obs: torch.Tensor, dones: torch.Tensor, q_taken: torch.Tensor,
