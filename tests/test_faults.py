@@ -49,6 +49,26 @@ def test_killed_processes_are_restarted_and_training_goes_on(tmp_path):
     assert summary["trajectory_batches_sent"] >= summary["trajectory_batches_received"] > 0
 
 
+@pytest.mark.slow
+def test_a_replay_stopped_by_sigterm_is_restarted_and_training_goes_on(tmp_path):
+    """A service exits 0 on SIGTERM; one stopped by someone else while the run goes on is restarted
+    like a crashed one, and the learner's updates go on past those made before."""
+    run_dir = tmp_path / "run"
+    config = tmp_path / "chaos.toml"
+    config.write_text("[train]\nenvs_per_actor = 2\n[cluster]\nrestart_backoff_s = 0.5\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "disastervc.services.coordinator", "chaos", "--config", str(config),
+         "--scene", "tiny", "--total-env-steps", "5000", "--run-dir", str(run_dir), "--eval-episodes", "1",
+         "--kill", "replay:TERM", "--warmup-s", "12", "--interval-s", "3", "--quiet"],
+        capture_output=True, text=True, timeout=280)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = (run_dir / "chaos.md").read_text()
+    assert "| replay | SIGTERM |" in report and "NOT RECOVERED" not in report, report
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["restarts"]["replay"] >= 1 and summary["failed"] == []
+    assert summary["processes"]["replay"]["exit_codes"][0] == 0 and len(summary["processes"]["replay"]["pids"]) >= 2
+
+
 def test_an_interrupted_checkpoint_write_never_replaces_the_last_good_one(tmp_path, monkeypatch):
     folder = tmp_path / "checkpoints"
     save_checkpoint(folder, 10, {"value": torch.ones(3)})

@@ -1,5 +1,8 @@
 """Bounded fault injection for ``dvc-cluster chaos``: while a run trains, kill -9 an actor, the learner
-and the replay in turn, then report what was injected, what recovered and what was lost."""
+and the replay in turn, then SIGTERM the replay (a clean exit 0 that the coordinator must still answer
+with a restart), and report what was injected, what recovered and what was lost.
+
+A target is a process name, optionally with the signal: ``replay:TERM``; the default signal is KILL."""
 
 from __future__ import annotations
 
@@ -14,7 +17,17 @@ from typing import Any
 
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 
-DEFAULT_TARGETS = ("actor0", "learner", "replay")
+DEFAULT_TARGETS = ("actor0", "learner", "replay", "replay:TERM")
+SIGNALS = {"KILL": signal.SIGKILL, "TERM": signal.SIGTERM}
+
+
+def parse_target(target: str) -> tuple[str, str]:
+    """``"replay:TERM"`` -> ``("replay", "TERM")``; ``"learner"`` -> ``("learner", "KILL")``."""
+    name, _, signal_name = target.partition(":")
+    signal_name = signal_name or "KILL"
+    if not name or signal_name not in SIGNALS:
+        raise ValueError(f"fault target {target!r}: expected NAME or NAME:SIGNAL with SIGNAL one of {sorted(SIGNALS)}")
+    return name, signal_name
 
 
 @dataclass
@@ -23,13 +36,14 @@ class Injection:
     process: str
     pid: int
     updates_before: float
+    signal_name: str = "KILL"
     recovered_after_s: float | None = None
 
 
 @dataclass
 class FaultInjector:
-    """Kills each of ``targets`` with SIGKILL, ``interval_s`` apart, after ``warmup_s``; then waits for
-    the learner's update count to grow again (recovery)."""
+    """Signals each of ``targets`` (SIGKILL unless it names another), ``interval_s`` apart, after
+    ``warmup_s``; then waits for the learner's update count to grow again (recovery)."""
 
     run_dir: Path
     targets: tuple[str, ...] = DEFAULT_TARGETS
@@ -39,6 +53,8 @@ class FaultInjector:
     _stop: threading.Event = field(default_factory=threading.Event)
 
     def start(self) -> threading.Thread:
+        for target in self.targets:
+            parse_target(target)  # a typo fails now, not after the warmup
         thread = threading.Thread(target=self._run, name="fault-injector", daemon=True)
         thread.start()
         return thread
@@ -60,13 +76,14 @@ class FaultInjector:
         if self._stop.wait(self.warmup_s):
             return
         for target in self.targets:
-            process = self._processes().get(target)
+            name, signal_name = parse_target(target)
+            process = self._processes().get(name)
             if process is None or process["pid"] is None:
                 continue
-            injection = Injection(at_s=time.monotonic() - started, process=target, pid=process["pid"],
-                                  updates_before=self._learner_updates())
+            injection = Injection(at_s=time.monotonic() - started, process=name, pid=process["pid"],
+                                  updates_before=self._learner_updates(), signal_name=signal_name)
             try:
-                os.kill(process["pid"], signal.SIGKILL)
+                os.kill(process["pid"], SIGNALS[signal_name])
             except ProcessLookupError:
                 continue
             self.injections.append(injection)
@@ -86,10 +103,10 @@ class FaultInjector:
 
 def chaos_report(injections: list[Injection], summary: dict[str, Any]) -> str:
     """What was injected, what recovered and what was lost, as a Markdown table and lines."""
-    lines = ["| t (s) | killed | pid | recovered after (s) |", "|---:|---|---:|---:|"]
+    lines = ["| t (s) | process | signal | pid | recovered after (s) |", "|---:|---|---|---:|---:|"]
     for item in injections:
         recovered = f"{item.recovered_after_s:.1f}" if item.recovered_after_s is not None else "NOT RECOVERED"
-        lines.append(f"| {item.at_s:.1f} | {item.process} | {item.pid} | {recovered} |")
+        lines.append(f"| {item.at_s:.1f} | {item.process} | SIG{item.signal_name} | {item.pid} | {recovered} |")
     lines += [
         "",
         f"restarts: {summary.get('restarts', {})}",
