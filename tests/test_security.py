@@ -29,6 +29,7 @@ from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.wire.protocol import ProtocolError, Signer, decode, encode
 from disastervc.common.wire.schemas import batch_schema, weights_schema
 from disastervc.common.wire.security import (
+    AllowList,
     CurveKeys,
     CurveKeysError,
     endpoint_is_loopback,
@@ -419,3 +420,43 @@ def test_a_byte_flipped_in_a_signed_plaintext_message_fails_the_signature(socket
         assert decode(recv_message(pull, 5000), signer=signer).seq == 2  # an unaltered one verifies
     finally:
         relay.close()
+
+
+# -- roles: each server socket admits only the keys of the roles that talk to it --------------------
+def test_each_server_socket_admits_only_its_roles_keys(keys_dir: Path, sockets: Sockets) -> None:
+    """An actor's key pushes trajectories but gets no batch (the learner's role); the learner's key gets
+    batches but pushes no trajectory."""
+    replay = ReplayThread(loopback_cluster(curve="on", keys_dir=str(keys_dir)))
+    actor, learner = CurveKeys.load(keys_dir, client="actor"), CurveKeys.load(keys_dir, client="learner")
+    config = SocketConfig(send_timeout_ms=200)
+    try:
+        as_learner = sockets.make(zmq.PUSH, config, connect=replay.cluster.trajectories, security=learner)
+        send_message(as_learner, encode("trajectory", trajectory_arrays(1.0), {"actor_id": 0, "episodes": []},
+                                        1, "learner-pretending"))
+        as_actor = sockets.make(zmq.PUSH, config, connect=replay.cluster.trajectories, security=actor)
+        assert send_message(as_actor, encode("trajectory", trajectory_arrays(2.0), {"actor_id": 0, "episodes": []},
+                                             2, "actor0"))
+        assert replay.wait_received(1, timeout_s=10.0)
+        thief = sockets.make(zmq.DEALER, config, connect=replay.cluster.batches, security=actor)
+        send_message(thief, encode("batch_request", {}, {"batch_size": 1}, 3, "actor-pretending"))
+        assert recv_message(thief, 2000) is None  # its handshake was refused: the request never arrived
+        assert not replay.service.waiting
+        rightful = sockets.make(zmq.DEALER, config, connect=replay.cluster.batches, security=learner)
+        send_message(rightful, encode("batch_request", {}, {"batch_size": 1}, 4, "learner"))
+        served = decode(recv_message(rightful, 10_000), batch_schema(OBS_SHAPE, N_ACTION_COMPONENTS))
+        assert np.all(served.arrays["rewards"] == 2.0)  # the actor's trajectory, the learner's was refused
+        assert replay.received() == 1
+    finally:
+        replay.stop()
+
+
+def test_the_allow_list_follows_its_folder_and_refuses_an_unsafe_one(keys_dir: Path) -> None:
+    allow_list = AllowList(keys_dir / "authorized_clients")
+    actor = CurveKeys.load(keys_dir, client="actor").client_public
+    assert allow_list.callback("trajectories", actor) and allow_list.callback("weights", actor)
+    assert not allow_list.callback("batches", actor)
+    (keys_dir / "authorized_clients" / "actor.key").unlink()  # revoked: its next connection is refused
+    assert not allow_list.callback("trajectories", actor)
+    os.chmod(keys_dir / "authorized_clients", 0o777)
+    with pytest.raises(CurveKeysError, match="writable by group or others.*chmod go-w"):
+        CurveKeys.load(keys_dir, server=True)

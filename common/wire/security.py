@@ -13,8 +13,15 @@ Layout of a keys directory made by ``dvc-cluster keys DIR`` (:func:`generate_key
     DIR/learner.key, DIR/learner.key_secret        the learner host
     DIR/authorized_clients/actor.key, learner.key  the allow-list the servers read
 
-Secret files are mode 0600 and refused when group- or world-accessible; public files are 0644.
-An actor host needs only ``server.key`` and the actor pair, never the server's secret.
+Secret files are mode 0600 and refused when group- or world-accessible; public files are 0644; an
+allow-list folder writable by group or others is refused. An actor host needs only ``server.key`` and
+the actor pair, never the server's secret.
+
+Roles: each server socket names its ZAP domain, and a client key is let in only where its role may
+talk (:data:`SOCKET_ROLES`): an actor's key reaches the trajectories and the weights, never the
+batches (the learner's). A key's role is its allow-list file name up to the first ``-`` (``actor.key``
+and ``actor-east.key`` are actors). The allow-list is read again whenever the folder changes, so
+deleting a key refuses its next connection (connections already made stay until they drop).
 
 When CURVE is used (``[cluster] curve``): "on" always; "auto" (the default) whenever any of the
 three endpoints is not loopback (127.0.0.0/8, ::1, localhost, ipc://, inproc://); "off" never, which
@@ -47,6 +54,13 @@ SERVER_KEY_NAME = "server"
 CLIENT_KEY_NAMES = ("actor", "learner")
 """Client roles: ``actor`` (PUSH to the replay, SUB to the learner), ``learner`` (DEALER to the replay)."""
 AUTHORIZED_DIR_NAME = "authorized_clients"
+SOCKET_ROLES: dict[str, frozenset[str]] = {
+    "trajectories": frozenset({"actor"}),  # the replay's PULL
+    "batches": frozenset({"learner"}),  # the replay's ROUTER
+    "weights": frozenset({"actor"}),  # the learner's PUB
+}
+"""ZAP domain of a server socket -> the client roles it admits. A socket without a domain (a test's
+own) admits every allow-listed key."""
 ENDPOINT_FIELDS = ("trajectories", "batches", "weights")
 _KEY_NAME = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 _Z85_KEY_LENGTH = 40
@@ -147,6 +161,10 @@ def _load_certificate(path: Path) -> tuple[bytes, bytes | None]:
 def _check_allow_list(directory: Path) -> None:
     if not directory.is_dir():
         raise CurveKeysError(f"missing allow-list folder {directory} (client public keys): {KEYS_HINT}")
+    mode = stat.S_IMODE(directory.stat().st_mode)
+    if mode & 0o022:
+        raise CurveKeysError(f"the allow-list folder {directory} is writable by group or others (mode {mode:04o}): "
+                             f"anyone could add a key; chmod go-w {directory}")
     keys = sorted(directory.glob("*.key"))
     if not keys:
         raise CurveKeysError(f"the allow-list folder {directory} holds no client *.key file: no client "
@@ -209,11 +227,16 @@ def _key_targets(directory: Path, clients: list[str]) -> list[Path]:
 
 
 # -- sockets --------------------------------------------------------------------------------------------
-def apply_server(sock: zmq.Socket, keys: CurveKeys) -> None:
-    """Make ``sock`` a CURVE server (before bind): it encrypts, and ZAP checks every client's key."""
+def apply_server(sock: zmq.Socket, keys: CurveKeys, role: str | None = None) -> None:
+    """Make ``sock`` a CURVE server (before bind): it encrypts, and ZAP checks every client's key, against
+    the roles :data:`SOCKET_ROLES` gives ``role`` (the socket's ZAP domain)."""
     if keys.server_secret is None:
         raise CurveKeysError(f"keys from {keys.keys_dir} were loaded without the server secret "
                              "(CurveKeys.load(..., server=True))")
+    if role is not None:
+        if role not in SOCKET_ROLES:
+            raise ValueError(f"unknown server socket role {role!r}; known: {sorted(SOCKET_ROLES)}")
+        sock.setsockopt(zmq.ZAP_DOMAIN, role.encode())
     sock.setsockopt(zmq.CURVE_SECRETKEY, keys.server_secret)
     sock.setsockopt(zmq.CURVE_PUBLICKEY, keys.server_public)
     sock.setsockopt(zmq.CURVE_SERVER, 1)
@@ -240,24 +263,53 @@ _authenticators: dict[int, _Shared] = {}
 _authenticators_lock = threading.Lock()
 
 
+def key_role(path: Path) -> str:
+    """The role of an allow-list file: its name up to the first ``-`` (``actor-east.key`` -> ``actor``)."""
+    return path.stem.split("-", 1)[0]
+
+
 class AllowList:
     """The ZAP handler's CURVE check: a client may connect when its public key is one of the ``*.key``
-    files of ``directory`` (read once, at start). A refused key is logged as a warning naming the key and
-    the folder, once per key: libzmq retries a refused client at every reconnect interval."""
+    files of ``directory`` and its role may talk to the socket's domain (:data:`SOCKET_ROLES`). The
+    folder is read again when its modification time changes (a key deleted or added). A refused key is
+    logged as a warning naming the key, the socket and the folder, once per key and socket: libzmq
+    retries a refused client at every reconnect interval."""
 
     def __init__(self, directory: Path) -> None:
         self.directory = directory
-        self.keys = frozenset(zmq.auth.load_certificates(str(directory)))
-        self.refused: set[bytes] = set()
+        self.roles: dict[bytes, str] = {}
+        self._read_at: float | None = None
+        self.refused: set[tuple[str, bytes]] = set()
+        self._reload()
+
+    def _reload(self) -> None:
+        try:
+            changed = self.directory.stat().st_mtime_ns
+        except OSError:
+            changed = None
+        if changed is not None and changed == self._read_at:
+            return
+        roles = {}
+        for path in sorted(self.directory.glob("*.key")) if changed is not None else ():
+            try:
+                roles[zmq.auth.load_certificate(path)[0]] = key_role(path)
+            except (OSError, ValueError) as exc:  # a half-written file: skipped until it is whole
+                log.warning("skipped allow-list file %s: %s", path, exc)
+        self.roles, self._read_at = roles, changed
 
     def callback(self, domain: str, client_key: bytes) -> bool:
-        """pyzmq's credentials-provider hook: ``client_key`` is the client's public key in Z85."""
-        if client_key in self.keys:
+        """pyzmq's credentials-provider hook: ``domain`` the socket's ZAP domain ("*" if it set none),
+        ``client_key`` the client's public key in Z85."""
+        self._reload()
+        role = self.roles.get(client_key)
+        admitted = SOCKET_ROLES.get(domain)
+        if role is not None and (admitted is None or role in admitted):
             return True
-        if client_key not in self.refused:
-            self.refused.add(client_key)
-            log.warning("refused a CURVE client whose public key %s is not in the allow-list %s",
-                        client_key.decode("ascii", "replace"), self.directory)
+        if (domain, client_key) not in self.refused:
+            self.refused.add((domain, client_key))
+            why = "is not in the allow-list" if role is None else f"is a {role}'s, which may not reach {domain}"
+            log.warning("refused a CURVE client on %s: its public key %s %s %s", domain,
+                        client_key.decode("ascii", "replace"), why, self.directory)
         return False
 
 
@@ -277,7 +329,9 @@ def start_authenticator(ctx: zmq.Context, keys: CurveKeys) -> ThreadAuthenticato
             return shared.authenticator
         authenticator = ThreadAuthenticator(ctx, log=logging.getLogger(f"{__name__}.zap"))
         authenticator.start()
-        authenticator.configure_curve_callback(domain="*", credentials_provider=AllowList(keys.authorized_dir))
+        allow_list = AllowList(keys.authorized_dir)
+        for domain in ("*", *SOCKET_ROLES):
+            authenticator.configure_curve_callback(domain=domain, credentials_provider=allow_list)
         _authenticators[id(ctx)] = _Shared(authenticator, keys.authorized_dir, 1)
         return authenticator
 

@@ -98,7 +98,7 @@ def _is_bad_int(value: Any, minimum: int) -> bool:
 
 def make_socket(ctx: zmq.Context, zmq_type: int, config: SocketConfig, bind: str | None = None,
                 connect: str | None = None, *, subscribe: bytes = b"", zmtp_heartbeat: bool = True,
-                security: CurveKeys | None = None) -> zmq.Socket:
+                security: CurveKeys | None = None, role: str | None = None) -> zmq.Socket:
     """A socket with every option of ``config`` applied, then bound and/or connected.
 
     Options are set before bind/connect because HWMs apply to pipes created afterwards. A SUB
@@ -110,7 +110,8 @@ def make_socket(ctx: zmq.Context, zmq_type: int, config: SocketConfig, bind: str
 
     ``security`` (see :mod:`.security`) makes a binding socket a CURVE server and a connecting one a
     CURVE client; the binding process must also run :func:`.security.start_authenticator`, or libzmq
-    admits any client key.
+    admits any client key. ``role`` (a server's: "trajectories", "batches", "weights") is its ZAP domain,
+    which decides whose keys it admits (:data:`.security.SOCKET_ROLES`).
     """
     if zmq_type not in _SUPPORTED_TYPES:
         raise ValueError(f"unsupported zmq socket type {zmq_type!r}")
@@ -122,7 +123,10 @@ def make_socket(ctx: zmq.Context, zmq_type: int, config: SocketConfig, bind: str
     try:
         _apply_options(sock, zmq_type, config, subscribe, zmtp_heartbeat)
         if security is not None:
-            (apply_server if bind is not None else apply_client)(sock, security)
+            if bind is not None:
+                apply_server(sock, security, role)
+            else:
+                apply_client(sock, security)
         if bind is not None:
             sock.bind(bind)
         if connect is not None:

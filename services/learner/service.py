@@ -108,7 +108,8 @@ class LearnerService:
         # a server for the actors (PUB) and a client of the replay (DEALER); None: no CURVE
         self.keys = load_service_keys(cluster, server=True, client="learner")
         self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
-        self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights, security=self.keys)
+        self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights, security=self.keys,
+                               role="weights")
         self.dealer: zmq.Socket | None = None
         self.sender = sender_id("learner")
         self.seq = 0

@@ -92,10 +92,11 @@ class ReplayService:
         self.context: zmq.Context = zmq.Context.instance()
         self.keys = load_service_keys(cluster, server=True)  # None: no CURVE (every endpoint on loopback)
         self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
+        # no ZMTP heartbeats: it stops reading on purpose when full
         self.pull = make_socket(self.context, zmq.PULL, pull_sockets, bind=cluster.trajectories,
-                                zmtp_heartbeat=False, security=self.keys)  # it stops reading on purpose when full
+                                zmtp_heartbeat=False, security=self.keys, role="trajectories")
         self.router = make_socket(self.context, zmq.ROUTER, request_sockets, bind=cluster.batches,
-                                  security=self.keys)
+                                  security=self.keys, role="batches")
         self.router.setsockopt(zmq.ROUTER_MANDATORY, 1)  # a vanished learner is an error, not a silent drop
         self.waiting: deque[Request] = deque()
         self.outstanding: Counter[bytes] = Counter()  # requests waiting, per learner connection
