@@ -275,8 +275,12 @@ def test_two_hosts_train_restart_and_stop_on_sigterm(netns_hosts, tmp_path, keys
          "--total-env-steps", "10000000", "--run-dir", str(run_dir), "--eval-episodes", "0", "--quiet"],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True)
     try:
-        processes = wait_for(lambda: json.loads((run_dir / "processes.json").read_text())
-                             if (run_dir / "processes.json").exists() else None, 60, "processes.json")
+        def all_started() -> dict | None:  # processes.json is rewritten as each process starts
+            path = run_dir / "processes.json"
+            processes = json.loads(path.read_text()) if path.exists() else {}
+            return processes if processes and all(e["pid"] is not None for e in processes.values()) else None
+
+        processes = wait_for(all_started, 60, "processes.json with every process started")
         ports = {name: entry["metrics_port"] for name, entry in processes.items()}
         assert {e["metrics_host"] for n, e in processes.items() if n.startswith("actor")} == {HOST_B}
 
