@@ -26,6 +26,8 @@ from disastervc.common.wire.protocol import (
 from disastervc.common.wire.schemas import (
     ArraySpec,
     MessageSchema,
+    batch_repeat_schema,
+    batch_schema,
     default_schemas,
     trajectory_schema,
     weights_schema,
@@ -406,3 +408,22 @@ def test_every_reason_label_is_produced_somewhere() -> None:
         guard.check("s", 1)
     produced.add(info.value.reason)
     assert produced == set(REASONS)
+
+
+def test_each_kind_of_a_socket_of_several_is_held_to_its_own_limits():
+    """A batch_repeat is a few hundred bytes: 64 KiB at most, even where batches of megabytes arrive."""
+    schemas = {"batch": batch_schema(), "batch_repeat": batch_repeat_schema()}
+    fat_repeat = encode("batch_repeat", {"uses": np.ones(20_000, np.int64)}, {"batch_id": 1}, 0, "replay")
+    assert reason_of(fat_repeat, schemas) == "too_large"
+    small = decode(encode("batch_repeat", {"uses": np.ones(2, np.int64)}, {"batch_id": 1}, 1, "replay"), schemas)
+    assert small.kind == "batch_repeat"
+    big_batch = encode("batch", trajectory_arrays(T=400, B=4), {}, 2, "replay")  # over 64 KiB, within its limits
+    assert decode(big_batch, schemas).kind == "batch"
+
+
+def test_a_boolean_version_and_an_axis_numpy_cannot_hold_are_protocol_errors():
+    header = msgpack.unpackb(bytes(encode("heartbeat", {}, {}, 0, "a")[0]), raw=False)
+    assert reason_of([msgpack.packb({**header, "v": True})], None) == "version"
+    descriptor = {"name": "x", "dtype": "|u1", "shape": [0, 2**64 - 1], "nbytes": 0}
+    frames = [msgpack.packb({**header, "arrays": [descriptor]}), b""]
+    assert reason_of(frames, None) == "shape"

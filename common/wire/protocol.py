@@ -57,20 +57,22 @@ SIGNATURE_SCHEME = "hmac-sha256"
 _HEADER_KEYS = frozenset({"v", "kind", "seq", "sender", "meta", "arrays"})
 _ARRAY_KEYS = frozenset({"name", "dtype", "shape", "nbytes"})
 _MAX_NDIM = 16
+_MAX_DIM = 2**40
+"""Longest axis a descriptor may give (numpy refuses 2^63 and up, even with another axis of 0)."""
 _DEFAULT_LIMITS = DecodeLimits()
 
 REASONS = (
     "truncated", "extra_frames", "frame", "too_large", "signature", "header", "version", "kind",
     "dtype", "shape", "nbytes", "nonfinite", "unexpected_array", "missing_array", "meta", "duplicate",
-    "range", "flood",
 )
-"""Every ``ProtocolError.reason`` decode and SequenceGuard can produce (a bounded label set), and
-"range": a value outside what an honest sender can produce (see :mod:`.bounds`), and "flood": more
-requests outstanding than a service allows one connection."""
+"""Every ``ProtocolError.reason`` decode and SequenceGuard can produce (a bounded label set)."""
+SERVICE_REASONS = ("range", "flood")
+"""Reasons of the services' own checks: "range", a value outside what an honest sender can produce
+(:mod:`.bounds`); "flood", more requests outstanding than the replay allows one connection."""
 
 
 class ProtocolError(ValueError):
-    """A message that must be dropped. ``reason`` is one of REASONS; ``detail`` is for the log."""
+    """A message that must be dropped. ``reason`` is one of REASONS or SERVICE_REASONS; ``detail`` is for the log."""
 
     def __init__(self, reason: str, detail: str) -> None:
         super().__init__(f"{reason}: {detail}")
@@ -162,11 +164,11 @@ def decode(frames: Sequence[Any], expect: MessageSchema | Mapping[str, MessageSc
     ``frames`` may hold bytes, memoryviews or zmq.Frame objects (``recv_multipart(copy=False)``).
     """
     views = _frame_views(frames)
+    given_limits = limits
     first_schema = expect if isinstance(expect, MessageSchema) else None
-    limits = limits or (first_schema.limits if first_schema else _DEFAULT_LIMITS)
+    limits = limits or (first_schema.limits if first_schema else _widest_limits(expect))
     total_bytes = sum(view.nbytes for view in views)
-    if total_bytes > limits.max_message_bytes:
-        raise ProtocolError("too_large", f"{total_bytes} bytes > limit {limits.max_message_bytes}")
+    _check_size(total_bytes, limits)
     if signer is not None:
         if len(views) < 2 or not signer.verify(views[:-1], views[-1]):
             raise ProtocolError("signature", "missing or invalid HMAC-SHA256 signature")
@@ -176,6 +178,9 @@ def decode(frames: Sequence[Any], expect: MessageSchema | Mapping[str, MessageSc
     if signed and signer is None:
         views = views[:-1]  # we were given no key: accept the message, ignore its signature frame
     schema = _schema_for(header["kind"], expect)
+    if schema is not None and given_limits is None and schema is not first_schema:
+        limits = schema.limits  # a socket of several kinds: each kind within its own limits
+        _check_size(total_bytes, limits)
     descriptors = header["arrays"]
     if len(views) - 1 < len(descriptors):
         raise ProtocolError("truncated", f"header lists {len(descriptors)} arrays, got {len(views) - 1}")
@@ -194,6 +199,20 @@ def decode(frames: Sequence[Any], expect: MessageSchema | Mapping[str, MessageSc
             _check_finite(name, array)
     return Message(kind=header["kind"], seq=header["seq"], sender=header["sender"], meta=header["meta"],
                    arrays=arrays)
+
+
+def _widest_limits(expect: Mapping[str, MessageSchema] | None) -> DecodeLimits:
+    """Before the kind is known: what the most generous of ``expect``'s schemas allows (the default's
+    without schemas); the kind's own limits apply once the header names it."""
+    if not expect:
+        return _DEFAULT_LIMITS
+    fields = ("max_message_bytes", "max_header_bytes", "max_container_len", "max_arrays")
+    return DecodeLimits(**{name: max(getattr(schema.limits, name) for schema in expect.values()) for name in fields})
+
+
+def _check_size(total_bytes: int, limits: DecodeLimits) -> None:
+    if total_bytes > limits.max_message_bytes:
+        raise ProtocolError("too_large", f"{total_bytes} bytes > limit {limits.max_message_bytes}")
 
 
 def _frame_views(frames: Sequence[Any]) -> list[memoryview]:
@@ -230,7 +249,7 @@ def _unpack_header(view: memoryview, limits: DecodeLimits) -> dict[str, Any]:
 def _check_header(header: dict[str, Any], have_signer: bool) -> bool:
     """Checks field presence and types; returns whether the message says it is signed."""
     keys = set(header)
-    if "v" in header and header["v"] != PROTOCOL_VERSION:
+    if "v" in header and (isinstance(header["v"], bool) or header["v"] != PROTOCOL_VERSION):
         raise ProtocolError("version", f"protocol version {header['v']!r}, we speak {PROTOCOL_VERSION}")
     signed = header.get("sig") == SIGNATURE_SCHEME
     if keys - {"sig"} != _HEADER_KEYS or ("sig" in header and not signed):
@@ -271,7 +290,7 @@ def _array_from(desc: Any, view: memoryview) -> np.ndarray:
     if not isinstance(dtype_str, str) or dtype_str not in ALLOWED_DTYPES:
         raise ProtocolError("dtype", f"array {name!r} has dtype {dtype_str!r:.40}, not on the allow-list")
     if (not isinstance(shape, list) or len(shape) > _MAX_NDIM
-            or not all(isinstance(d, int) and not isinstance(d, bool) and d >= 0 for d in shape)):
+            or not all(isinstance(d, int) and not isinstance(d, bool) and 0 <= d <= _MAX_DIM for d in shape)):
         raise ProtocolError("shape", f"array {name!r} has an invalid shape {shape!r:.200}")
     dtype = np.dtype(dtype_str)
     expected_nbytes = math.prod(shape) * dtype.itemsize
@@ -377,6 +396,6 @@ class SequenceGuard:
 
 
 __all__ = [
-    "PROTOCOL_VERSION", "REASONS", "SIGNATURE_SCHEME", "ArraySpec", "DecodeLimits", "Message",
+    "PROTOCOL_VERSION", "REASONS", "SERVICE_REASONS", "SIGNATURE_SCHEME", "ArraySpec", "DecodeLimits", "Message",
     "MessageSchema", "ProtocolError", "SequenceGuard", "Signer", "decode", "encode", "sender_id",
 ]
