@@ -27,9 +27,13 @@ XI_WINDOW = 10
 
 
 def cluster_command(algo: str, actors: int, env_steps: int, scene: str, run_dir: Path) -> list[str]:
-    return [sys.executable, "-m", "disastervc.services.coordinator", "up", "--algo", algo, "--scene", scene,
-            "--actors", str(actors), "--total-env-steps", str(env_steps), "--run-dir", str(run_dir),
-            "--eval-episodes", "0", "--quiet"]
+    """The run, on the paper's 3D CNN (the network RLlib's side wraps too; see bench_rllib)."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    config = run_dir.with_name(run_dir.name + ".toml")
+    config.write_text('[algo]\narchitecture = "paper"\n')
+    return [sys.executable, "-m", "disastervc.services.coordinator", "up", "--config", str(config), "--algo", algo,
+            "--scene", scene, "--actors", str(actors), "--total-env-steps", str(env_steps), "--run-dir",
+            str(run_dir), "--overwrite", "--eval-episodes", "0", "--quiet"]
 
 
 def read_timeline(run_dir: Path) -> list[dict[str, Any]]:

@@ -6,7 +6,8 @@ Writes bench/results_learner.json. Beside each learner rate stands the FLOP/s it
 update counted by torch's FlopCounterMode, forward and backward) against a float32 matmul ceiling
 measured in the same run with the same threads.
 
-Full model (MHRA and PC) and the plain CNN (use_mhra=False, use_pc=False) on the default
+The paper's 3D CNN, full (MHRA and PC) and plain (use_mhra=False, use_pc=False), and the egocentric
+network (architecture "ego", the default), full and plain, on the default
 (2, 10, 50, 50) observation with U = 2 and 5 x 8 x 5 actions; one learner batch is the paper's 150
 transitions (10 sequences of 15 steps), actor batches are 16 observations.
 """
@@ -27,6 +28,7 @@ from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.sim.batched import BatchedDisasterSim
 
 OBS_SHAPE = (2, 10, 50, 50)
 N_UVS = 2
@@ -37,9 +39,13 @@ MATMUL_SIZES = (512, 1024, 2048)
 
 
 def random_batch(rng: np.random.Generator, steps: int, sequences: int) -> TrajectoryBatch:
-    # sparse like a real observation: obstacles, a few UVs and PoIs
-    obs = (rng.random((steps + 1, sequences, *OBS_SHAPE)) < 0.05).astype(np.float32) * 0.5
+    """Real city-earthquake observations under random actions (the ego network reads the UVs' markers)."""
+    envs = BatchedDisasterSim("city-earthquake", n_envs=sequences)
+    obs = np.empty((steps + 1, sequences, *OBS_SHAPE), dtype=np.float32)
+    obs[0] = envs.reset(seed=int(rng.integers(2**31)))
     actions = np.stack([rng.integers(0, d, size=(steps, sequences, N_UVS)) for d in ACTION_DIMS], axis=-1)
+    for t in range(steps):
+        obs[t + 1] = envs.step(actions[t].reshape(sequences, -1))[0]
     return TrajectoryBatch(obs=obs, actions=actions.reshape(steps, sequences, -1).astype(np.int64),
                            rewards=rng.normal(size=(steps, sequences)).astype(np.float32),
                            behaviour_logp=np.full((steps, sequences), -6.0, dtype=np.float32),
@@ -132,8 +138,11 @@ def main() -> int:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     load_before = os.getloadavg()[0]
-    rows = [bench("full (MHRA + PC)", {}, args.seconds, args.threads),
-            bench("plain CNN", {"use_mhra": False, "use_pc": False}, args.seconds, args.threads)]
+    rows = [bench("full (MHRA + PC)", {"architecture": "paper"}, args.seconds, args.threads),
+            bench("plain CNN", {"architecture": "paper", "use_mhra": False, "use_pc": False}, args.seconds,
+                  args.threads),
+            bench("ego full", {}, args.seconds, args.threads),
+            bench("ego plain", {"use_mhra": False, "use_pc": False}, args.seconds, args.threads)]
     ceiling = matmul_ceiling(args.seconds, args.threads)
     print(f"torch {torch.__version__}, {args.threads} threads, obs {OBS_SHAPE}, U={N_UVS}, "
           f"actions {ACTION_DIMS}, learner batch 150 transitions, actor batch {ACTOR_BATCH}")
@@ -155,8 +164,9 @@ def main() -> int:
                "targets": {"learner_transitions_per_s": 1000, "actor_obs_per_s": 1000}}
     args.output.write_text(json.dumps(results, indent=1) + "\n")
     if args.profile:
-        write_profile("full (MHRA + PC)", {}, PROFILE_DIR / "learner_full.txt")
-        write_profile("plain CNN", {"use_mhra": False, "use_pc": False}, PROFILE_DIR / "learner_plain.txt")
+        write_profile("full (MHRA + PC)", {"architecture": "paper"}, PROFILE_DIR / "learner_full.txt")
+        write_profile("plain CNN", {"architecture": "paper", "use_mhra": False, "use_pc": False},
+                      PROFILE_DIR / "learner_plain.txt")
         print(f"profiles in {PROFILE_DIR}")
     return 0
 

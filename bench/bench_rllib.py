@@ -65,7 +65,8 @@ class DisasterVCAPPOModule(TorchRLModule, ValueFunctionAPI, TargetNetworkAPI):
 
     def setup(self) -> None:
         nvec = [int(n) for n in self.action_space.nvec]
-        overrides = dict(self.model_config.get("algo_overrides", {}))
+        # the paper's 3D CNN: its factorised logits are what TorchMultiCategorical takes
+        overrides = {"architecture": "paper", **self.model_config.get("algo_overrides", {})}
         config = make_algo_config("impact", **overrides)
         self.net = build_model(tuple(self.observation_space.shape), len(nvec) // 3, tuple(nvec[:3]), config)
         self.action_dist_cls = TorchMultiCategorical.get_partial_dist_cls(input_lens=nvec)
