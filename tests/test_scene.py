@@ -29,7 +29,9 @@ def test_the_contract_example_loads():
 
 
 def test_bundled_scenes_load_by_name():
-    assert {"city-earthquake", "tiny"} <= set(bundled_scene_names())
+    assert {"city-earthquake", "tiny", "small-city"} <= set(bundled_scene_names())
+    small = load_scene("small-city")
+    assert (small.n_pois, small.n_uvs, small.sim_params().T) == (20, 2, 60)
     city = load_scene("city-earthquake")
     assert city.n_pois == 250 and city.n_uvs == 2
     assert city.workzone_m.tolist() == [1000, 1000, 200]
