@@ -22,7 +22,7 @@ from disastervc.common.config.loader import ConfigError, load_config_file
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.wire.security import generate_keys
 from disastervc.services.coordinator.cluster import ClusterRun, loopback_endpoints
-from disastervc.services.coordinator.hosts import REMOTE_WRAPPER, remote_command
+from disastervc.services.coordinator.hosts import REMOTE_WRAPPER, host_check_command, remote_command
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
 
@@ -81,6 +81,9 @@ def test_hosts_table_from_toml(tmp_path, keys_dir):
      "CURVE encryption is required"),
     ([{"address": "h1", "services": ["replay", "learner"]}], {"base_port": 70000}, "cluster.base_port"),
     ([{"address": "h1", "services": ["replay", "learner"], "python": "python3"}], {}, "python must be an absolute"),
+    ([{"address": "h1", "services": ["replay", "learner"]},
+      {"address": "h2", "ssh_user": "-oProxyCommand=touch /tmp/x", "actors": 1, "metrics_bind": "0.0.0.0"}], {},
+     "ssh_user must be a plain user name"),
 ])
 def test_hosts_validation_names_the_field(keys_dir, hosts, extra, message):
     values = {"hosts": hosts, "keys_dir": str(keys_dir), **extra}
@@ -107,7 +110,7 @@ def test_plan_places_processes_on_their_hosts(tmp_path, keys_dir):
     assert remote.remote == "dvc@10.9.0.2" and remote.host == "10.9.0.2"
     assert remote.argv[:8] == ("ssh", "-T", "-o", "BatchMode=yes", "-o", "ServerAliveInterval=5", "-o",
                                "ServerAliveCountMax=3")
-    assert remote.argv[8:11] == ("-p", "2222", "dvc@10.9.0.2")
+    assert remote.argv[8:12] == ("-p", "2222", "--", "dvc@10.9.0.2")  # no destination read as an option
     assert "/opt/py/bin/python -u -m disastervc.services.actor" in remote.argv[-1]
     assert "--actor-id 2" in remote.argv[-1] and "--log-file" not in remote.argv[-1]
     assert specs["actor3"].host == "10.9.0.3"
@@ -331,3 +334,22 @@ def test_two_hosts_train_restart_and_stop_on_sigterm(netns_hosts, tmp_path, keys
     targets = {t["labels"]["process"]: t["targets"][0] for t in
                json.loads((run_dir / "prometheus_targets.json").read_text())}
     assert targets["learner"] == f"{HOST_A}:{ports['learner']}" and targets["actor1"] == f"{HOST_B}:{ports['actor1']}"
+
+
+def test_the_host_check_quotes_every_configured_path(keys_dir, tmp_path):
+    """A python path or keys folder with quotes and a command substitution reaches the remote shell as
+    text: the check fails naming it, and nothing it spells is run."""
+    pwned = tmp_path / "pwned"
+    odd = tmp_path / f"it's $(touch {pwned})"  # the keys folder here, absent "there" (removed below)
+    shutil.copytree(keys_dir, odd)
+    for python, code, message in ((str(odd), 12, f"no interpreter {odd}"), (PYTHON, 13, f"no CURVE keys folder {odd}")):
+        cluster = ClusterConfig.from_dict({
+            "keys_dir": str(odd), "metrics_bind": "0.0.0.0",
+            "hosts": [{"address": "h1", "services": ["replay", "learner"]},
+                      {"address": "h2", "ssh_user": "dvc", "actors": 1, "python": python}]})
+        command = host_check_command(cluster, cluster.hosts[1])
+        shutil.rmtree(odd, ignore_errors=True)
+        result = subprocess.run(["bash", "-c", command], capture_output=True, text=True, timeout=30)
+        assert result.returncode == code and message in result.stderr, result.stderr
+        shutil.copytree(keys_dir, odd)
+    assert not pwned.exists()

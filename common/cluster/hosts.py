@@ -37,6 +37,8 @@ ENDPOINT_OFFSETS = {"trajectories": 0, "batches": 1, "weights": 2}
 """Port of each endpoint relative to ``cluster.base_port``."""
 METRICS_OFFSET = 3
 _HOST_NAME = re.compile(r"^[A-Za-z0-9]([A-Za-z0-9.-]{0,252})$")
+_USER_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_.-]{0,63}$")
+"""A POSIX user name: it never starts with '-', so ssh cannot read it as an option."""
 
 
 @dataclass(frozen=True)
@@ -73,8 +75,9 @@ class HostConfig:
             value = getattr(self, name)
             if value is not None and (not isinstance(value, str) or not value.strip()):
                 raise ValueError(f"{where}: {name} must be a non-empty string or omitted, got {value!r}")
-        if self.ssh_user is not None and any(c in self.ssh_user for c in " @:/"):
-            raise ValueError(f"{where}: ssh_user must be a plain user name, got {self.ssh_user!r}")
+        if self.ssh_user is not None and not _USER_NAME.match(self.ssh_user):
+            raise ValueError(f"{where}: ssh_user must be a plain user name (letters, digits, '_', '.', '-', "
+                             f"not first), got {self.ssh_user!r}")
         if self.python is not None and not self.python.startswith("/"):
             raise ValueError(f"{where}: python must be an absolute path, got {self.python!r}")
         unknown = [s for s in self.services if s not in HOST_SERVICES]

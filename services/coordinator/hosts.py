@@ -136,7 +136,7 @@ def process_spec(planned: PlannedProcess, config_text: str, run_dir: Path, grace
 
 def ssh_argv(host: HostConfig, remote_command_text: str) -> tuple[str, ...]:
     """``ssh`` (the system's OpenSSH client) running ``remote_command_text`` on ``host``."""
-    return ("ssh", *SSH_BASE_OPTIONS, *host.ssh_options, host.destination, remote_command_text)
+    return ("ssh", *SSH_BASE_OPTIONS, *host.ssh_options, "--", host.destination, remote_command_text)
 
 
 def remote_command(argv: tuple[str, ...], config_path: Path, config_text: str, workdir: str | None,
@@ -153,22 +153,29 @@ def remote_command(argv: tuple[str, ...], config_path: Path, config_text: str, w
     return " && ".join(steps)
 
 
+def host_check_command(cluster: ClusterConfig, host: HostConfig) -> str:
+    """The remote shell's checks of ``host``: bash, its interpreter, the CURVE keys folder, its workdir.
+    Every configured path is quoted, in the test and in the message alike."""
+    quote = shlex.quote
+    python = host.python or sys.executable
+    checks = ["command -v bash >/dev/null || { echo 'no bash' >&2; exit 11; }",
+              f"test -x {quote(python)} || {{ echo {quote(f'no interpreter {python}')} >&2; exit 12; }}"]
+    if needs_curve(process_cluster(cluster, host)) and cluster.keys_dir:
+        checks.append(f"test -d {quote(cluster.keys_dir)} || "
+                      f"{{ echo {quote(f'no CURVE keys folder {cluster.keys_dir}')} >&2; exit 13; }}")
+    if host.workdir:
+        checks.insert(0, f"cd {quote(host.workdir)} || exit 14")
+    return " && ".join(checks)
+
+
 def check_remote_hosts(cluster: ClusterConfig, timeout_s: float = 30.0) -> None:
     """Before anything starts: each SSH host answers (BatchMode), has bash and its interpreter, and
     the CURVE keys folder where the config says; HostCheckError naming the host otherwise."""
     for host in cluster.hosts:
         if not host.remote:
             continue
-        python = host.python or sys.executable
-        checks = ["command -v bash >/dev/null || { echo 'no bash' >&2; exit 11; }",
-                  f"test -x {shlex.quote(python)} || {{ echo 'no interpreter {python}' >&2; exit 12; }}"]
-        if needs_curve(process_cluster(cluster, host)) and cluster.keys_dir:
-            checks.append(f"test -d {shlex.quote(cluster.keys_dir)} || "
-                          f"{{ echo 'no CURVE keys folder {cluster.keys_dir}' >&2; exit 13; }}")
-        if host.workdir:
-            checks.insert(0, f"cd {shlex.quote(host.workdir)} || exit 14")
-        argv = ("ssh", *SSH_BASE_OPTIONS, "-o", "ConnectTimeout=10", *host.ssh_options, host.destination,
-                " && ".join(checks))
+        argv = ("ssh", *SSH_BASE_OPTIONS, "-o", "ConnectTimeout=10", *host.ssh_options, "--", host.destination,
+                host_check_command(cluster, host))
         try:
             result = subprocess.run(argv, capture_output=True, text=True, timeout=timeout_s,
                                     stdin=subprocess.DEVNULL)
