@@ -41,6 +41,8 @@ from disastervc.common.models.mhra import MHRA
 from disastervc.common.models.network import ModelOutput, stem_stride
 from disastervc.common.models.pixel_control import PixelControlHead
 from disastervc.common.sim.observation import OBSTACLE_VALUE
+from disastervc.common.sim.params import SimParams
+from disastervc.common.sim.physics import canonical_moves
 
 if TYPE_CHECKING:
     from disastervc.common.algos.config import AlgoConfig
@@ -55,9 +57,6 @@ GLOBAL_CHANNELS = 3  # channel 1 summed over heights, obstacle share, other UVs
 
 def canonical_row_mask(action_dims: Sequence[int]) -> torch.Tensor:
     """(A,) bool: True for the move-table rows that are the first of their move."""
-    from disastervc.common.sim.params import SimParams  # sim imports nothing of models
-    from disastervc.common.sim.physics import canonical_moves
-
     n_polar, n_azimuth, n_distance = (int(v) for v in action_dims)
     canonical = canonical_moves(SimParams(n_polar=n_polar, n_azimuth=n_azimuth, n_distance=n_distance))
     return torch.from_numpy(canonical == np.arange(canonical.size))
@@ -68,10 +67,10 @@ def uv_cube_coordinates(obs: torch.Tensor, n_uvs: int, columns: torch.Tensor | N
 
     First per column (x, y): channel 0 summed over the heights is 2.0 per obstacle cube plus the
     markers of the UVs in the column (< 2), so its remainder modulo 2 names the UVs there (exact in
-    float32 while the obstacle count and the markers fit the significand: up to 16 UVs under 16
-    heights); then the height within the UV's column. ``columns`` is ``obs[:, 0].sum(dim=1)`` where the
-    caller has it. A UV whose marker is nowhere (impossible for an observation of the env) reads as
-    cube (0, 0, 0)."""
+    float32 while twice the obstacle count and the markers fit its 24-bit significand: up to 19 UVs
+    under the paper's 10 heights); then the height within the UV's column. ``columns`` is
+    ``obs[:, 0].sum(dim=1)`` where the caller has it. A UV whose marker is nowhere (impossible for an
+    observation of the env) reads as cube (0, 0, 0)."""
     B, _, Z, X, Y = obs.shape
     columns = obs[:, 0].sum(dim=1) if columns is None else columns
     flat = torch.remainder(columns, OBSTACLE_VALUE).reshape(B, X * Y)
