@@ -173,7 +173,7 @@ def big_batch() -> TrajectoryBatch:
                            dones=np.zeros((steps, sequences), bool), weight_version=np.ones(sequences, np.int64))
 
 
-def test_a_flood_of_requests_from_one_connection_is_capped_and_a_learner_still_gets_batches(replay):
+def test_a_flood_of_requests_from_one_connection_is_capped_and_a_learner_is_served_first(replay):
     cluster, service, context = replay
     flooder = context.socket(zmq.DEALER)
     flooder.connect(cluster.batches)
@@ -183,12 +183,14 @@ def test_a_flood_of_requests_from_one_connection_is_capped_and_a_learner_still_g
     assert wait_until(lambda: service.m_rejected.labels(reason="flood")._value.get() == flood - service.max_outstanding,
                       seconds=60)
     assert len(service.waiting) == service.max_outstanding == 2 * cluster.batch_prefetch
-    learner = request(context, cluster, flood + 1)
+    learner = request(context, cluster, flood + 1)  # asks after the flooder's requests that were let in
     assert wait_until(lambda: len(service.waiting) == service.max_outstanding + 1)
-    for seq in range(1, service.max_outstanding // 2 + 2):  # b_K = 2 uses each: the flooder's, then the learner's
-        push(context, cluster, batch(), seq=seq)
+    push(context, cluster, batch(), seq=1)
     frames = recv_message(learner, 10_000)
-    assert frames is not None and decode(frames).kind == "batch"
+    assert frames is not None
+    served = decode(frames)
+    assert served.kind == "batch" and served.arrays["uses"].tolist() == [1, 1]  # the first use: the learner's
+    assert wait_until(lambda: service.m_served._value.get() == 2)  # the second went to the flooder
     for sock in (flooder, learner):
         sock.close(linger=0)
 

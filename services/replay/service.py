@@ -14,15 +14,17 @@ first moves the batch over the network.
 What a peer may cost: a trajectory is checked against :class:`TrajectoryBounds` (T, B, magnitudes,
 actor id) before it is stored, and its frames are capped at the largest an honest one has (MAXMSGSIZE,
 before libzmq buffers them). A learner connection may keep at most ``2 * batch_prefetch`` requests
-outstanding (more are rejected as "flood"), every send is non-blocking, and a connection whose pipe is
-full (it asks and does not read) loses all its requests instead of stalling the loop.
+outstanding (more are rejected as "flood"), and a connection that ever flooded is served only when no
+other request waits, so a flood cannot take batches from a learner that keeps to its credit. Every send
+is non-blocking, and a connection whose pipe is full (it asks and does not read) loses all its requests
+instead of stalling the loop.
 """
 
 from __future__ import annotations
 
 import logging
 import time
-from collections import Counter, deque
+from collections import Counter, OrderedDict, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -42,6 +44,8 @@ from disastervc.common.wire.sockets import make_socket, recv_message, send_messa
 
 log = logging.getLogger(__name__)
 DRAIN_PER_POLL = 16
+MAX_FLOODERS = 4096
+"""Connections remembered as having flooded (the least recent forgotten), so reconnecting cannot grow it."""
 
 
 @dataclass
@@ -101,6 +105,7 @@ class ReplayService:
         self.waiting: deque[Request] = deque()
         self.outstanding: Counter[bytes] = Counter()  # requests waiting, per learner connection
         self.max_outstanding = 2 * cluster.batch_prefetch  # twice what an honest learner keeps out
+        self.flooders: OrderedDict[bytes, None] = OrderedDict()
         self.next_batch_id = 0
         limits = bounds.decode_limits(self.obs_shape, n_action_components) if bounds else None
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components, limits)
@@ -205,6 +210,7 @@ class ReplayService:
             try:
                 held = held_batch_ids(decode(frames[1:], self.request_schema).meta)
                 if self.outstanding[identity] >= self.max_outstanding:
+                    self._remember_flooder(identity)
                     raise ProtocolError("flood", f"a connection asked for more than {self.max_outstanding} "
                                                  "batches at once (2 x cluster.batch_prefetch)")
             except ProtocolError as exc:
@@ -243,7 +249,7 @@ class ReplayService:
         learner that reconnected, Lazy Pirate, left requests behind under an identity that is gone): the
         request it went to (None if none) and whether it went as a repeat of a batch that learner holds."""
         while self.waiting:
-            request = self.waiting.popleft()
+            request = self._next_request()
             self._forget_one(request.identity)
             repeat = stored.batch_id in request.held
             try:
@@ -256,6 +262,20 @@ class ReplayService:
                 self.m_stale.inc()
                 self._drop_connection(request.identity, "gone")
         return None, False
+
+    def _remember_flooder(self, identity: bytes) -> None:
+        self.flooders[identity] = None
+        self.flooders.move_to_end(identity)
+        if len(self.flooders) > MAX_FLOODERS:
+            self.flooders.popitem(last=False)
+
+    def _next_request(self) -> Request:
+        """The oldest request of a connection that never flooded, else the oldest of all."""
+        for index, request in enumerate(self.waiting):
+            if request.identity not in self.flooders:
+                del self.waiting[index]
+                return request
+        return self.waiting.popleft()
 
     def _forget_one(self, identity: bytes) -> None:
         self.outstanding[identity] -= 1
