@@ -135,3 +135,35 @@ def test_the_watchdog_fails_a_run_whose_env_steps_stop_moving():
             ClusterConfig(stall_timeout_s=bad)
     with pytest.raises(ValueError, match="cluster.republish_interval_s must be a finite number"):
         ClusterConfig(republish_interval_s=float("inf"))
+
+
+@pytest.mark.slow
+def test_kill_9_of_a_training_coordinator_leaves_no_service_running(tmp_path: Path):
+    """A real `dvc-cluster up`: once its replay, learner and actor run, kill -9 of the coordinator; every
+    one of them is gone soon after (the services stop on the SIGTERM the kernel sends them)."""
+    run_dir = tmp_path / "run"
+    coordinator = subprocess.Popen(
+        [sys.executable, "-m", "disastervc.services.coordinator", "up", "--scene", "tiny", "--actors", "1",
+         "--total-env-steps", "10000000", "--run-dir", str(run_dir), "--eval-episodes", "0", "--quiet"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL)
+    pid_file = run_dir / "processes.json"
+    services: list[int] = []
+    try:
+        def started() -> bool:
+            entries = json.loads(pid_file.read_text()).values() if pid_file.is_file() else []
+            services[:] = [entry["pid"] for entry in entries if entry["pid"] is not None]
+            return len(services) == 3 and all(alive(pid) for pid in services)
+
+        assert wait_for(started, 120), "the replay, the learner and the actor did not all start"
+        assert wait_for(lambda: (run_dir / "logs" / "actor0.log").is_file()
+                        and "weights version" in (run_dir / "logs" / "actor0.log").read_text(), 120)
+        coordinator.kill()
+        coordinator.wait(timeout=30)
+        assert wait_for(lambda: not any(alive(pid) for pid in services), 30), "services outlived the coordinator"
+    finally:
+        if coordinator.poll() is None:
+            coordinator.kill()
+            coordinator.wait(timeout=30)
+        for pid in services:  # left over only where the test failed
+            if alive(pid):
+                os.kill(pid, signal.SIGKILL)
