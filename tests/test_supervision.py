@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from disastervc.common.cluster.config import ClusterConfig
+from disastervc.services.coordinator.scrape import ClusterView
 from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
 
 COORDINATOR = """
@@ -167,3 +168,19 @@ def test_kill_9_of_a_training_coordinator_leaves_no_service_running(tmp_path: Pa
         for pid in services:  # left over only where the test failed
             if alive(pid):
                 os.kill(pid, signal.SIGKILL)
+
+
+def scrape(**counters: float) -> dict:
+    return {name: [({}, value)] for name, value in counters.items()}
+
+
+def test_the_transport_account_counts_only_refused_trajectories_and_what_a_restarted_replay_held():
+    view = ClusterView()
+    view.update("actor0", scrape(dvc_trajectory_batches_sent_total=12))
+    view.update("learner", scrape(dvc_messages_rejected_total=5))  # batches the learner refused: not trajectories
+    view.update("replay", scrape(dvc_trajectory_batches_received_total=7, dvc_trajectory_batches_rejected_total=1,
+                                 dvc_messages_rejected_total=3, dvc_replay_occupancy_batches=4))
+    view.update("replay", scrape(dvc_trajectory_batches_received_total=1, dvc_replay_occupancy_batches=1))  # restarted
+    assert view.transport() == {"trajectory_batches_sent": 12, "trajectory_batches_received": 8,
+                                "trajectory_batches_rejected": 1, "batches_not_received": 3,
+                                "replay_batches_lost_held": 4}

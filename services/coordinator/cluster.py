@@ -260,16 +260,11 @@ class ClusterRun:
 
     def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
         view = self.view
-        sent = view.count("dvc_trajectory_batches_sent_total")
-        received = view.count("dvc_trajectory_batches_received_total")
         summary: dict[str, Any] = {
             "algo": self.train.algo, "scene": self.train.scene, "run_dir": str(self.run_dir),
             "env_steps": view.count("dvc_env_steps_total"), "episodes": view.count("dvc_episodes_total"),
             "updates": 0, "weight_version": view.weight_version, "wall_s": round(wall_s, 1),
-            "trajectory_batches_sent": sent, "trajectory_batches_received": received,
-            "messages_rejected": view.count("dvc_messages_rejected_total"),
-            # sent but never taken by the replay: lost with a killed replay, or still queued at the end
-            "batches_not_received": max(sent - received - view.count("dvc_messages_rejected_total"), 0),
+            **view.transport(), "messages_rejected": view.count("dvc_messages_rejected_total"),
             "replay_batches_dropped": view.count("dvc_replay_batches_dropped_total"),
             "replay_batches_served": view.count("dvc_replay_batches_served_total"),
             "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},

@@ -59,9 +59,14 @@ class ClusterView:
     counters: dict[str, MonotonicTotal] = field(default_factory=dict)
     latest_episode: dict[str, float] = field(default_factory=dict)
     weight_version: int = 0
+    held: dict[str, float] = field(default_factory=dict)
+    """Batches each replay held at its last scrape."""
+    lost_held: float = 0.0
+    """Batches held by a replay that then restarted (as of its last scrape before): lost with it."""
 
     COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
-                "dvc_trajectory_batches_received_total", "dvc_messages_rejected_total",
+                "dvc_trajectory_batches_received_total", "dvc_trajectory_batches_rejected_total",
+                "dvc_messages_rejected_total",
                 "dvc_trajectory_batches_dropped_total", "dvc_replay_batches_dropped_total",
                 "dvc_replay_batches_served_total", "dvc_learner_updates_total", "dvc_learner_transitions_total")
 
@@ -72,6 +77,7 @@ class ClusterView:
             return None
         episodes_counter = self.counters.get("dvc_episodes_total")
         episodes_before = episodes_counter.last.get(process) if episodes_counter else None
+        self._count_lost_held(process, samples)
         for name in self.COUNTERS:
             self.counters.setdefault(name, MonotonicTotal()).observe(process, total(samples, name))
         if "dvc_learner_weight_version" in samples:
@@ -83,6 +89,26 @@ class ClusterView:
         self.latest_episode.update(report)
         return report
 
+    def _count_lost_held(self, process: str, samples: Samples) -> None:
+        """A replay whose received count went down was restarted: what it held at the scrape before is lost."""
+        if "dvc_replay_occupancy_batches" not in samples:
+            return
+        received = self.counters.get("dvc_trajectory_batches_received_total")
+        before = received.last.get(process) if received else None
+        if before is not None and total(samples, "dvc_trajectory_batches_received_total") < before:
+            self.lost_held += self.held.get(process, 0.0)
+        self.held[process] = total(samples, "dvc_replay_occupancy_batches")
+
     def count(self, name: str) -> int:
         counter = self.counters.get(name)
         return int(counter.value) if counter else 0
+
+    def transport(self) -> dict[str, int]:
+        """The summary's account of trajectory batches: sent, received, rejected by the replay, sent but
+        neither (lost with a killed replay, or still queued at the end) and held by a replay that restarted."""
+        sent = self.count("dvc_trajectory_batches_sent_total")
+        received = self.count("dvc_trajectory_batches_received_total")
+        rejected = self.count("dvc_trajectory_batches_rejected_total")
+        return {"trajectory_batches_sent": sent, "trajectory_batches_received": received,
+                "trajectory_batches_rejected": rejected, "batches_not_received": max(sent - received - rejected, 0),
+                "replay_batches_lost_held": int(self.lost_held)}

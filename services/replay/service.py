@@ -118,6 +118,7 @@ class ReplayService:
     def _metrics(self, metrics: MetricsRegistry) -> None:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
+        self.m_rejected_trajectories = metrics.create(catalogue.TRAJECTORIES_REJECTED)
         self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
         self.m_repeats = metrics.counter("dvc_replay_batches_repeated_total",
                                          "Uses sent as a batch_repeat: the id only, the learner held the batch.")
@@ -182,10 +183,10 @@ class ReplayService:
             if self.bounds is not None:
                 self.bounds.check(batch, message.meta["actor_id"])
         except ProtocolError as exc:
-            self._reject(exc.reason, exc.detail)
+            self._reject(exc.reason, exc.detail, trajectory=True)
             return
         except ValueError as exc:
-            self._reject("invalid", str(exc))
+            self._reject("invalid", str(exc), trajectory=True)
             return
         before = self.replay.dropped_transitions
         before_batches = self.replay.dropped_batches
@@ -197,8 +198,10 @@ class ReplayService:
         self.m_dropped_batches.inc(self.replay.dropped_batches - before_batches)
         self.m_occupancy.set(self.replay.occupancy)
 
-    def _reject(self, reason: str, detail: str) -> None:
+    def _reject(self, reason: str, detail: str, trajectory: bool = False) -> None:
         self.m_rejected.labels(reason=reason).inc()
+        if trajectory:  # counted apart too: the summary's lost batches are those neither taken nor refused
+            self.m_rejected_trajectories.labels(reason=reason).inc()
         self.rejections.warning(reason, "rejected a message (%s): %s", reason, detail)
 
     def _drain_requests(self) -> None:
