@@ -6,6 +6,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 import pytest
@@ -102,3 +103,30 @@ def test_a_signal_checkpoints_evaluates_and_writes_the_summary(tmp_path: Path, n
     assert load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))["env_steps"] == summary["env_steps"]
     assert "stopping after this round" in stderr and "Traceback" not in stderr
     assert "--resume continues the run" in stderr
+
+
+def test_a_second_signal_stops_at_once_without_the_evaluation(tmp_path: Path):
+    run_dir = tmp_path / "run"
+    seen: list[str] = []
+    with subprocess.Popen([sys.executable, "-m", "disastervc.services.trainer.cli", *TINY, "--eval-episodes", "20",
+                           "--total-env-steps", "100000000", "--run-dir", str(run_dir)],
+                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as process:
+        reader = threading.Thread(target=lambda: seen.extend(iter(lambda: process.stderr.read(1), "")), daemon=True)
+        reader.start()
+        try:
+            wait_for(lambda: (run_dir / "config.json").is_file() or process.poll() is not None, 120, "the run")
+            process.send_signal(signal.SIGINT)
+            # a second signal sent before the first is handled would merge with it: wait for the first's answer
+            wait_for(lambda: "stopping after this round" in "".join(seen) or process.poll() is not None, 60,
+                     "the first signal's answer")
+            process.send_signal(signal.SIGINT)
+            process.wait(timeout=120)
+            reader.join(timeout=10)
+        finally:
+            process.kill()
+    stderr = "".join(seen)
+    assert process.returncode == 130, stderr
+    summary = json.loads((run_dir / "summary.json").read_text())
+    assert summary["stopped_by"] == "SIGINT" and summary["evaluation"] == {}
+    assert load_checkpoint(latest_checkpoint(run_dir / "checkpoints"))["env_steps"] == summary["env_steps"]
+    assert "Traceback" not in stderr

@@ -130,22 +130,14 @@ class SerialTrainer:
             {"train": self.config.to_dict(), "algo": self.algo.to_dict(),
              "sim": self.scene.sim_params(**self.config.sim_params).resolved_dict()}, indent=1) + "\n")
         started = time.perf_counter()
-        last_checkpoint = self.learner.updates
         with ScalarWriter(self.run_dir / "tb") as scalars, Progress(
                 self.config.total_env_steps, initial=self.env_steps, enabled=self.show_progress) as progress:
-            while self.env_steps < self.config.total_env_steps and not (stop is not None and stop.is_set()):
-                stats = self.train_round()
-                scalars.add_many("learner", stats, self.env_steps)
-                scalars.add_many("episode", self.tracker.means(), self.env_steps)
-                progress.update(self.env_steps, self.learner.updates, self.tracker.episodes, self.tracker.means())
-                if self.learner.updates - last_checkpoint >= self.config.checkpoint_every_updates:
-                    self.checkpoint()
-                    last_checkpoint = self.learner.updates
+            cut_short = self._train_until(stop, scalars, progress)
             stopped_by = (stop.signal_name or "signal") if stop is not None and stop.is_set() else "budget"
-            log.info("%s at %d env steps: checkpoint %s", stopped_by, self.env_steps, self.checkpoint())
+            log.info("%s at %d env steps: checkpoint %s", stopped_by, self.env_steps, self._final_checkpoint())
             latest = self.run_dir.resolve() / "checkpoints" / "latest.pth"
             try:
-                evaluation = self._evaluate()
+                evaluation = {} if cut_short else self._evaluate()
             except KeyboardInterrupt:
                 log.warning("evaluation interrupted: summary.json has none")
                 evaluation = {}
@@ -158,6 +150,34 @@ class SerialTrainer:
                                checkpoint=str(latest), eval_episodes=self.config.eval_episodes)
         (self.run_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n")
         return summary
+
+    def _final_checkpoint(self) -> Path:
+        try:
+            return self.checkpoint()
+        except KeyboardInterrupt:  # a second signal while it was written: stopping must not lose it
+            log.warning("signal during the final checkpoint: writing it again")
+            return self.checkpoint()
+
+    def _train_until(self, stop: StopRequest | None, scalars: ScalarWriter, progress: Progress) -> bool:
+        """Rounds until the budget or ``stop``, with scalars, progress and periodic checkpoints. Returns
+        True when a second signal (a KeyboardInterrupt once ``stop`` is set) cut a round short: the run
+        then stops at once, without evaluating."""
+        last_checkpoint = self.learner.updates
+        try:
+            while self.env_steps < self.config.total_env_steps and not (stop is not None and stop.is_set()):
+                stats = self.train_round()
+                scalars.add_many("learner", stats, self.env_steps)
+                scalars.add_many("episode", self.tracker.means(), self.env_steps)
+                progress.update(self.env_steps, self.learner.updates, self.tracker.episodes, self.tracker.means())
+                if self.learner.updates - last_checkpoint >= self.config.checkpoint_every_updates:
+                    self.checkpoint()
+                    last_checkpoint = self.learner.updates
+        except KeyboardInterrupt:
+            if stop is None or not stop.is_set():
+                raise  # an interrupt nobody asked to handle (no StopSignal installed)
+            log.warning("second signal: stopping within the round, without the evaluation")
+            return True
+        return False
 
     def train_round(self) -> dict[str, float]:
         """Each worker in turn unrolls once and its batch goes into the RER; before a batch is added to

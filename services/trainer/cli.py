@@ -68,8 +68,8 @@ def main(config_file: Path | None, no_pc: bool, no_mhra: bool, heads: int | None
         trainer = SerialTrainer(config, show_progress=not quiet)
     except (SceneError, CheckpointError, FileNotFoundError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    stop = StopSignal(announce="stopping after this round: checkpoint, evaluation (Ctrl-C again skips it), "
-                               "summary.json", second_interrupts=True).install()
+    stop = StopSignal(announce="stopping after this round: checkpoint, evaluation, summary.json (Ctrl-C again: "
+                               "at once, without the evaluation)", second_interrupts=True).install()
     summary = trainer.run(stop)
     evaluation = summary.evaluation
     click.echo(f"run directory: {Path(config.run_dir).resolve()}")
