@@ -6,11 +6,13 @@ A plan is a list of :class:`RunSpec`; the P and U sweeps also write their genera
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from disastervc.common.algos.config import make_algo_config
 from disastervc.common.experiments.presets import ALL_ALGORITHMS, PLANNER_NAMES, Preset
 from disastervc.common.sim.generate import CitySpec, generate_city
 from disastervc.common.sim.scene import Scene, load_scene
@@ -47,14 +49,24 @@ class RunSpec:
     sim_params: dict[str, Any] = field(default_factory=dict)
     run_dir: str = ""
     """Training run directory (learned algorithms only)."""
+    seed: int | None = None
+    """Training seed of this run (learned, after :func:`expand_seeds`); None for a plan's row or a planner."""
+    architecture: str = ""
+    """The network that produced a learned row (AlgoConfig.architecture, resolved when planned); "" for planners."""
 
     @property
     def learned(self) -> bool:
         return self.algo not in PLANNER_NAMES
 
+    @property
+    def row(self) -> tuple[str, tuple[tuple[str, float], ...]]:
+        """What the seeds of one (setting, algorithm) share: the key intervals are pooled by."""
+        return self.label, tuple(sorted(self.setting.items()))
+
     def describe(self) -> str:
         setting = ", ".join(f"{k}={_short(v)}" for k, v in self.setting.items())
-        return f"{self.label} ({setting})"
+        seed = f", seed {self.seed}" if self.seed is not None else ""
+        return f"{self.label} ({setting}{seed})"
 
 
 def _short(value: float) -> str:
@@ -75,9 +87,24 @@ def _spec(experiment: str, label: str, algo: str, scene: str, setting: dict[str,
           tag: str = "") -> RunSpec:
     learned = algo not in PLANNER_NAMES
     run_dir = str(out / "runs" / _slug(f"{tag}-{label}" if tag else label)) if learned else ""
+    algo_overrides = {**(preset.overrides if learned else {}), **(overrides or {})}
+    architecture = make_algo_config(algo, **algo_overrides).architecture if learned else ""
     return RunSpec(experiment=experiment, label=label, algo=algo, scene=scene, setting=dict(setting),
-                   algo_overrides={**(preset.overrides if learned else {}), **(overrides or {})},
-                   sim_params=preset.sim_params(**(sim or {})), run_dir=run_dir)
+                   algo_overrides=algo_overrides, sim_params=preset.sim_params(**(sim or {})), run_dir=run_dir,
+                   architecture=architecture)
+
+
+def expand_seeds(specs: list[RunSpec], seeds: int, first_seed: int = 0) -> list[RunSpec]:
+    """One run per training seed of every learned spec (``first_seed`` ... ``first_seed + seeds - 1``,
+    each in ``RUN_DIR/seedN``), planners once; the order keeps a plan's rows together."""
+    expanded: list[RunSpec] = []
+    for spec in specs:
+        if not spec.learned:
+            expanded.append(spec)
+            continue
+        for seed in range(first_seed, first_seed + seeds):
+            expanded.append(dataclasses.replace(spec, seed=seed, run_dir=str(Path(spec.run_dir) / f"seed{seed}")))
+    return expanded
 
 
 def _scene_snr(scene: Scene, preset: Preset) -> float:
@@ -99,13 +126,27 @@ def plan_ablation(preset: Preset, out: Path) -> list[RunSpec]:
             for label, overrides in ABLATION_VARIANTS]
 
 
+PAPER_BEST_CELL = (4, 3)
+"""Table 2's best (H, b_K), the centre of the ``cross`` design."""
+
+
+def heads_bk_cells(preset: Preset) -> list[tuple[int, int]]:
+    """(H, b_K) of Table 2 at ``preset``: the full grid, or the cross through H = 4, b_K = 3."""
+    if preset.heads_bk_design == "grid":
+        return [(heads, b_k) for b_k in preset.bk_grid for heads in preset.heads_grid]
+    best_heads, best_bk = PAPER_BEST_CELL
+    cells = [(heads, best_bk) for heads in preset.heads_grid]
+    cells += [(best_heads, b_k) for b_k in preset.bk_grid if (best_heads, b_k) not in cells]
+    return sorted(cells, key=lambda cell: (cell[1], cell[0]))
+
+
 def plan_heads_bk(preset: Preset, out: Path) -> list[RunSpec]:
-    """Table 2: DRL-DisasterVC(3D) for every H of ``heads_grid`` and b_K of ``bk_grid``."""
+    """Table 2: DRL-DisasterVC(3D) at every (H, b_K) of :func:`heads_bk_cells`."""
     scene = load_scene(preset.scene)
     setting = base_setting(scene, _scene_snr(scene, preset))
     return [_spec("heads-bk", f"H={heads}, b_K={b_k}", "drl-disastervc", preset.scene,
                   {**setting, "H": heads, "b_K": b_k}, preset, out, {"heads": heads, "b_K": b_k})
-            for b_k in preset.bk_grid for heads in preset.heads_grid]
+            for heads, b_k in heads_bk_cells(preset)]
 
 
 def _city_scene(preset: Preset, out: Path, n_pois: int, n_uvs: int) -> tuple[str, Scene]:

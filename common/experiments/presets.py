@@ -3,8 +3,10 @@
 * ``smoke`` — every experiment finishes in well under a minute on a 2-core CPU (CI runs them all).
   Tiny scenes, 20-slot episodes, a few hundred env steps, narrow networks. The numbers only show
   that the pipeline works; nothing has learned anything.
-* ``cpu`` — fits a 2-core laptop: the main comparison (six algorithms) plus the ablation (four
-  variants) took 40 minutes run side by side (see :data:`CPU` for the arithmetic).
+* ``cpu`` — fits a 2-core machine: each experiment at most ~2 hours (an estimate from measured
+  per-step costs, see :data:`CPU_EXPERIMENTS` and :mod:`~disastervc.common.experiments.budget`), with 3
+  training seeds for the main comparison and the ablation and 50 evaluation episodes per mode (the uvs
+  sweep: 10), grids reduced where the budget forces it (each report says which and why).
 * ``paper`` — the paper's scale (section 6: P/U/snr0 grids, T = 400, 50 evaluation episodes, the
   full 5 x 4 grid of Table 2, 16 actors). Meant for a machine with a GPU and many cores.
 """
@@ -22,6 +24,11 @@ PLANNER_NAMES = ("sp-ga", "random")
 ALL_ALGORITHMS = (*ALGO_NAMES, *PLANNER_NAMES)
 """The six algorithms of section 6.3, ours first, then the learned and the planned baselines."""
 EXPERIMENTS = ("main", "ablation", "heads-bk", "pois", "uvs", "snr")
+EVAL_MODES = ("sampled", "greedy")
+"""How a learned policy acts in evaluation (``--policy-option greedy=true`` is the second)."""
+PLANNER_MODE = "planned"
+"""The one evaluation of a planner (SP (GA), random), compared against either mode of a learned row."""
+HEADS_BK_DESIGNS = ("grid", "cross")
 
 
 @dataclass(frozen=True)
@@ -76,10 +83,34 @@ class Preset:
     checkpoint_every_updates: int = 200
     show_train_progress: bool = False
     """Draw SerialTrainer's own progress bar (worth it when a run takes minutes)."""
+    seeds: int = 1
+    """Training seeds per learned (setting, algorithm): each is trained once per seed (seeds ``--seed``,
+    ``--seed`` + 1, ...); planners are evaluated once. Intervals bootstrap over these seeds."""
+    eval_modes: tuple[str, ...] = EVAL_MODES
+    """How learned policies act when evaluated: ``sampled`` (from the policy, with the episode's seed)
+    and/or ``greedy`` (the most likely action). Each mode is its own ``eval_episodes`` episodes."""
+    heads_bk_design: str = "grid"
+    """Table 2's cells: ``grid`` (every H of ``heads_grid`` x every b_K of ``bk_grid``) or ``cross`` (H over
+    ``heads_grid`` at b_K = 3 and b_K over ``bk_grid`` at H = 4, the paper's best: the cells the claims
+    "H = 4 best" and "xi rises with b_K up to 3" are read from)."""
+    budget_note: str = ""
+    """What this preset spends on the experiment and why (the report prints it)."""
+    per_experiment: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = ()
+    """Field overrides per experiment (``(("main", (("seeds", 3),)), ...)``), applied by
+    :meth:`for_experiment`; a resolved preset has none."""
 
     def __post_init__(self) -> None:
-        for name in ("env_steps", "eval_episodes", "actors", "sweep_pois", "sweep_uvs", "checkpoint_every_updates"):
+        for name in ("env_steps", "eval_episodes", "actors", "sweep_pois", "sweep_uvs", "checkpoint_every_updates",
+                     "seeds"):
             _check_positive_int(name, getattr(self, name))
+        if not self.eval_modes or not set(self.eval_modes) <= set(EVAL_MODES) or \
+                len(set(self.eval_modes)) != len(self.eval_modes):
+            raise ValueError(f"preset {self.name!r}: eval_modes must be distinct values of {EVAL_MODES}, "
+                             f"got {self.eval_modes!r}")
+        if self.heads_bk_design not in HEADS_BK_DESIGNS:
+            raise ValueError(f"preset {self.name!r}: heads_bk_design must be one of {HEADS_BK_DESIGNS}, "
+                             f"got {self.heads_bk_design!r}")
+        self._check_per_experiment()
         if self.T is not None:
             _check_positive_int("T", self.T)
         for name in ("poi_grid", "uv_grid", "heads_grid", "bk_grid"):
@@ -95,6 +126,22 @@ class Preset:
             raise ValueError(f"preset {self.name!r}: snr_grid_db must be finite numbers, got {self.snr_grid_db!r}")
         if not self.scene:
             raise ValueError(f"preset {self.name!r}: scene must be a scene name or path")
+
+    def _check_per_experiment(self) -> None:
+        settable = {f.name for f in dataclasses.fields(self)} - {"name", "per_experiment"}
+        for experiment, changes in self.per_experiment:
+            if experiment not in EXPERIMENTS:
+                raise ValueError(f"preset {self.name!r}: per_experiment names {experiment!r}; "
+                                 f"known: {', '.join(EXPERIMENTS)}")
+            unknown = sorted(key for key, _ in changes if key not in settable)
+            if unknown:
+                raise ValueError(f"preset {self.name!r}: per_experiment[{experiment!r}] sets unknown fields "
+                                 f"{unknown}; settable: {sorted(settable)}")
+
+    def for_experiment(self, experiment: str) -> Preset:
+        """The preset as ``experiment`` runs it: its ``per_experiment`` overrides applied (and dropped)."""
+        changes = dict(dict(self.per_experiment).get(experiment, ()))
+        return dataclasses.replace(self, **changes, per_experiment=())
 
     @property
     def overrides(self) -> dict[str, Any]:
@@ -113,6 +160,7 @@ class Preset:
     def to_dict(self) -> dict[str, Any]:
         out = dataclasses.asdict(self)
         out["algo_overrides"] = {k: list(v) if isinstance(v, tuple) else v for k, v in self.algo_overrides}
+        out["per_experiment"] = {experiment: dict(changes) for experiment, changes in self.per_experiment}
         return out
 
 
@@ -129,39 +177,74 @@ SMOKE = Preset(
     poi_grid=(12, 36), uv_grid=(2, 4), snr_grid_db=(13.0, 17.0),
     heads_grid=(1, 4), bk_grid=(1, 3), sweep_pois=24, sweep_uvs=2, T=20,
     # 30-transition batches = 2 sequences of 15: a learner update costs a fifth of the paper's
-    algo_overrides=(("batch_size", 30), ("conv_channels", (8, 16)), ("fc_width", 64), ("pc_channels", 8)),
-    checkpoint_every_updates=1000,
+    algo_overrides=(("batch_size", 30), ("conv_channels", (8, 16)), ("fc_width", 64), ("pc_channels", 8),
+                    ("ego_channels", (4, 8))),
+    checkpoint_every_updates=1000, seeds=2,
+    budget_note="a pipeline check: two seeds so that the bootstrap over seeds is exercised, two episodes per "
+                "mode; nothing learns at 300 env steps.",
 )
 """Scaled-down grids (P in {12, 36} on a 300 m city, U in {2, 4}, snr0 in {13, 17} dB, H in {1, 4} x
-b_K in {1, 3}); no setting equals one of the paper's, so the report lists the paper's numbers beside
-"not run at this preset"."""
+b_K in {1, 3}), two seeds; no setting equals one of the paper's, so the report lists the paper's numbers
+beside "not run at this preset" and every claim is "not resolved"."""
+
+CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
+    ("main", (("env_steps", 80_000), ("seeds", 3), ("budget_note",
+        "3 seeds of the four learned rows and 50 episodes per mode (issue 13's protocol) leave about 80k env "
+        "steps per run inside 2 hours; evaluation is about half of it (16 evaluations of 50 episodes)."))),
+    ("ablation", (("env_steps", 70_000), ("seeds", 3), ("budget_note",
+        "3 seeds of the four variants at 50 episodes per mode; the full model's pixel control is the dearest "
+        "step (1/100 s), so 70k env steps per run."))),
+    ("heads-bk", (("env_steps", 80_000), ("heads_grid", (1, 4, 16)), ("bk_grid", (1, 2, 3, 4)),
+                  ("heads_bk_design", "cross"), ("budget_note",
+        "the full model at every cell costs 1/100 s a step, so not the 20-cell grid: the cross through the "
+        "paper's best cell, H in {1, 4, 16} at b_K = 3 and b_K in {1, 2, 3, 4} at H = 4 (6 cells, the ones the "
+        "claims \"H = 4 best\" and \"xi peaks at b_K = 3\" read), 1 seed each (intervals over episodes only), "
+        "80k env steps per cell."))),
+    ("pois", (("env_steps", 80_000), ("poi_grid", (175, 325, 475)), ("budget_note",
+        "3 values of P (175 to 475, the claims' P = 475 included) x 6 algorithms at 50 episodes per mode fit "
+        "2 hours with 1 seed (intervals over episodes only) and 80k env steps per run."))),
+    ("uvs", (("env_steps", 40_000), ("uv_grid", (2, 6, 10)), ("eval_episodes", 10), ("budget_note",
+        "cost grows with U (assumed in proportion to U / 2), so U in {2, 6, 10} (the claims are at U = 6 and "
+        "10; 4 and 25 do not fit), 1 seed, 10 evaluation episodes per mode (50 would be 3.4 hours of "
+        "evaluation alone) and 40k env steps per run."))),
+    ("snr", (("env_steps", 80_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
+        "3 values of snr0 (13, 15, 17 dB; the serviced radius follows) x 6 algorithms at 50 episodes per mode "
+        "fit 2 hours with 1 seed (intervals over episodes only) and 80k env steps per run."))),
+)
+"""The ``cpu`` preset's budget per experiment, sized with :mod:`~disastervc.common.experiments.budget`'s
+per-step costs to at most ~2 hours each on 2 cores (an estimate, printed in each report; the CPU these
+were sized on was shared, so nothing was timed for them). ``tests/test_experiments.py`` recomputes every
+estimate and holds it under 2 hours."""
 
 CPU = Preset(
     name="cpu",
-    description="2-core CPU: 150k env steps per run on city-earthquake (T = 400), 10 evaluation episodes",
-    env_steps=150_000, eval_episodes=10, scene="city-earthquake", city=CityShape(),
-    poi_grid=(175, 325, 475), uv_grid=(2, 4, 10), snr_grid_db=(13.0, 15.0, 17.0),
-    heads_grid=(1, 4, 16), bk_grid=(1, 3), show_train_progress=True,
+    description="2-core CPU: each experiment at most ~2 hours (estimated) on city-earthquake or generated "
+                "cities (T = 400), 50 evaluation episodes per mode",
+    env_steps=80_000, eval_episodes=50, scene="city-earthquake", city=CityShape(),
+    poi_grid=(175, 325, 475), uv_grid=(2, 6, 10), snr_grid_db=(13.0, 15.0, 17.0),
+    heads_grid=(1, 4, 16), bk_grid=(1, 2, 3, 4), show_train_progress=True, per_experiment=CPU_EXPERIMENTS,
 )
-"""Estimate, from the serial trainer measured on this 2-core machine (city-earthquake, T = 400, one
-actor of 10 envs, 1.5k-4.5k-step runs with the CPU otherwise idle): drl-disastervc ~100 env steps/s
-(pixel control dominates), w/o PC ~400, w/o MHRA ~570, w/o both ~900, IMPACT ~930, CA2C ~1650,
-IMPALA ~1800. At 150k steps per run: main = 25 + 2.7 + 1.5 + 1.4 min of training, ablation = 25 +
-6.3 + 4.4 + 2.8 min, plus 10-20 s of (sampled) evaluation per run. Measured on 2026-12-12: the two run
-at once with ``--jobs 2`` each took 35 and 40 min of wall time (docs/results/README.md). Each
-sweep (3 settings x six algorithms) is ~1.5-2 h; heads-bk (H in {1, 4, 16} x b_K in {1, 3}) ~2.5 h."""
+"""Per experiment (``CPU_EXPERIMENTS``, estimated with common/experiments/budget.py on 2 idle cores, runs
+one after another): main 80k env steps x 3 seeds, ~1.9 h (1.1 h of it evaluation: 26 evaluations of 50
+episodes); ablation 70k x 3 seeds, ~2.0 h; heads-bk 6 cells of the cross through H = 4, b_K = 3, 80k x 1
+seed, ~1.9 h; pois and snr 3 settings x 6 algorithms, 80k x 1 seed, ~2.0 h each; uvs U in {2, 6, 10}, 40k x
+1 seed, 10 episodes, ~1.9 h. The per-step costs were measured on the paper's 3D CNN in December 2026; the
+``ego`` network was sized to a similar per-transition cost but was not timed here, so each figure is an
+estimate and the report says so."""
 
 PAPER = Preset(
     name="paper",
-    description="the paper's scale: 3M env steps per run, 16 actors, T = 400, 50 evaluation episodes",
+    description="the paper's scale: 3M env steps per run, 16 actors, T = 400, 50 evaluation episodes, 3 seeds",
     env_steps=3_000_000, eval_episodes=50, scene="city-earthquake", city=CityShape(),
     poi_grid=(175, 250, 325, 400, 475), uv_grid=(2, 4, 6, 8, 10, 15, 20, 25),
     snr_grid_db=(13.0, 14.0, 15.0, 16.0, 17.0),
-    heads_grid=(1, 2, 4, 8, 16), bk_grid=(1, 2, 3, 4), actors=16, show_train_progress=True,
+    heads_grid=(1, 2, 4, 8, 16), bk_grid=(1, 2, 3, 4), actors=16, show_train_progress=True, seeds=3,
+    budget_note="the paper's grids with 3 seeds; days of CPU for the actors and a GPU for the learner.",
 )
-"""Section 6's grids: P from 175 to 475, U from 2 to 25, snr0 from 13 to 17 dB, H x b_K of Table 2.
-The paper does not state its training length; 3M env steps is ours (its Figure 7a's curves flatten
-there). Needs a GPU (``--device cuda``) and days of CPU for the actors; not meant for a laptop."""
+"""Section 6's grids: P from 175 to 475, U from 2 to 25, snr0 from 13 to 17 dB, H x b_K of Table 2,
+3 training seeds per learned row. The paper does not state its training length; 3M env steps is ours
+(its Figure 7a's curves flatten there). Needs a GPU (``--device cuda``) and days of CPU for the actors;
+not meant for a laptop."""
 
 PRESETS: dict[str, Preset] = {preset.name: preset for preset in (SMOKE, CPU, PAPER)}
 

@@ -1,0 +1,107 @@
+"""What an experiment costs, estimated before it runs: the ETA's weights and each preset's budget statement.
+
+Nothing here is measured at run time. The per-env-step costs below were measured once with the serial
+trainer on this project's 2-core machine, otherwise idle (city-earthquake, T = 400, U = 2, one actor of
+10 envs, 1.5k-4.5k-step runs, section 4.2's 3D CNN). They are an estimate for any other architecture,
+scene or load: the ``ego`` network (the default since) was sized to cost about the same per
+transition, and a CPU shared with other work is slower. Two assumptions on top, both stated in every
+report: a run's training and evaluation cost grows in proportion to U / 2 (the simulator and the
+per-UV policy both scale with the UVs), and runs go one after another (``--jobs 1``) on both cores.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass
+
+from disastervc.common.experiments.plans import RunSpec
+from disastervc.common.experiments.presets import Preset
+
+SECONDS_PER_STEP = {"impact": 1 / 930, "ca2c": 1 / 1650, "impala": 1 / 1800}
+"""Serial-trainer seconds per env step of the baselines (measured, see the module docstring)."""
+DRL_SECONDS_PER_STEP = {(True, True): 1 / 100, (False, True): 1 / 400, (True, False): 1 / 570,
+                        (False, False): 1 / 900}
+"""drl-disastervc keyed by (use_pc, use_mhra): pixel control dominates."""
+PLANNER_SECONDS_PER_SLOT = 0.002
+"""One evaluation slot of a planner (the simulator step and the planner's own move)."""
+LEARNED_EVAL_FACTOR = 4.0
+"""A learned policy's evaluation slot costs this many planner slots (one forward pass per slot)."""
+SETUP_S = 2.0
+"""Building the envs and the models of a training run."""
+TWO_HOURS_S = 7200.0
+"""The issue's ceiling for one experiment at the ``cpu`` preset on 2 cores."""
+
+
+def _uv_factor(spec: RunSpec) -> float:
+    return max(1.0, float(spec.setting.get("U", 2)) / 2.0)
+
+
+def training_s_per_step(spec: RunSpec) -> float:
+    """Estimated seconds per env step of training ``spec`` (0 for a planner)."""
+    if not spec.learned:
+        return 0.0
+    if spec.algo == "drl-disastervc":
+        key = (bool(spec.algo_overrides.get("use_pc", True)), bool(spec.algo_overrides.get("use_mhra", True)))
+        per_step = DRL_SECONDS_PER_STEP[key]
+    else:
+        per_step = SECONDS_PER_STEP[spec.algo]
+    return per_step * _uv_factor(spec)
+
+
+def evaluation_s(spec: RunSpec, preset: Preset) -> float:
+    """Estimated seconds of every evaluation of one trained policy (each mode) or of a planner (once)."""
+    slots = preset.eval_episodes * (preset.T or 400) * PLANNER_SECONDS_PER_SLOT * _uv_factor(spec)
+    if not spec.learned:
+        return slots
+    return slots * LEARNED_EVAL_FACTOR * len(preset.eval_modes)
+
+
+def run_cost_s(spec: RunSpec, preset: Preset) -> float:
+    """One seed of ``spec``: training (learned) and evaluation."""
+    if not spec.learned:
+        return evaluation_s(spec, preset)
+    return SETUP_S + preset.env_steps * training_s_per_step(spec) + evaluation_s(spec, preset)
+
+
+@dataclass(frozen=True)
+class BudgetEstimate:
+    """An experiment's estimated cost at a preset (every seed of every learned run, every evaluation)."""
+
+    trainings: int
+    """Training runs: learned (setting, algorithm) pairs x seeds."""
+    evaluations: int
+    """Evaluations of ``eval_episodes`` episodes each (learned: one per mode and seed; planners: one)."""
+    training_s: float
+    evaluation_s: float
+
+    @property
+    def total_s(self) -> float:
+        return self.training_s + self.evaluation_s
+
+    def statement(self, preset: Preset) -> str:
+        """One sentence for the report: what was spent and what it is estimated to cost."""
+        return (f"{self.trainings} training run(s) of {preset.env_steps:,} env steps ({preset.seeds} seed(s) per "
+                f"learned row) and {self.evaluations} evaluation(s) of {preset.eval_episodes} episodes: estimated "
+                f"{_hours(self.training_s)} of training and {_hours(self.evaluation_s)} of evaluation, "
+                f"{_hours(self.total_s)} in all on 2 idle cores with --jobs 1 (an estimate from per-step costs "
+                "measured once, see common/experiments/budget.py, not a measurement of this run)")
+
+
+def _hours(seconds: float) -> str:
+    return f"{seconds / 60:.1f} min" if seconds < 3600 else f"{seconds / 3600:.2f} h"
+
+
+def estimate(specs: Iterable[RunSpec], preset: Preset) -> BudgetEstimate:
+    """The cost of ``specs`` (a plan, one spec per (setting, algorithm)) at ``preset``'s seeds and modes."""
+    trainings = evaluations = 0
+    training = evaluation = 0.0
+    for spec in specs:
+        if spec.learned:
+            trainings += preset.seeds
+            evaluations += preset.seeds * len(preset.eval_modes)
+            training += preset.seeds * (SETUP_S + preset.env_steps * training_s_per_step(spec))
+            evaluation += preset.seeds * evaluation_s(spec, preset)
+        else:
+            evaluations += 1
+            evaluation += evaluation_s(spec, preset)
+    return BudgetEstimate(trainings=trainings, evaluations=evaluations, training_s=training, evaluation_s=evaluation)
