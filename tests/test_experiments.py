@@ -1,5 +1,6 @@
 """dvc-experiment: presets, plans, the paper's numbers, reports and plots, and every experiment's smoke
-preset end to end through the CLI (the slow part: about half a minute each on two cores)."""
+preset end to end through the CLI (the slow part: a minute or more each on two cores). The bootstrap,
+the claims and the budget are tested without training in tests/test_experiment_stats.py."""
 
 from __future__ import annotations
 
@@ -11,7 +12,15 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from disastervc.common.experiments.plans import ABLATION_VARIANTS, PLANS, RunSpec, plan_heads_bk, plan_pois
+from disastervc.common.experiments.claims import format_interval
+from disastervc.common.experiments.plans import (
+    ABLATION_VARIANTS,
+    PLANS,
+    RunSpec,
+    expand_seeds,
+    plan_heads_bk,
+    plan_pois,
+)
 from disastervc.common.experiments.presets import (
     ALL_ALGORITHMS,
     EXPERIMENTS,
@@ -23,8 +32,15 @@ from disastervc.common.experiments.presets import (
     get_preset,
 )
 from disastervc.common.experiments.reference import load_reference, parse_text_figure, table2_cell, text_figures
-from disastervc.common.experiments.report import NOT_RUN, format_mean_std, render_report
-from disastervc.common.experiments.runner import ExperimentResult, RunResult, execute_plan, load_results, machine_info
+from disastervc.common.experiments.report import NOT_RUN, render_report
+from disastervc.common.experiments.runner import (
+    Evaluation,
+    ExperimentResult,
+    RunResult,
+    execute_plan,
+    load_results,
+    machine_info,
+)
 from disastervc.services.experiment.cli import main
 
 METRICS = ("zeta", "sigma", "kappa", "xi", "energy_kj")
@@ -112,9 +128,11 @@ def test_text_figures_are_parsed_and_matched():
 
 
 def _fake_run(label: str, algo: str, setting: dict, xi: float, scene: str = "city-earthquake") -> RunResult:
-    metrics = {name: {"mean": xi if name == "xi" else 0.5, "std": 0.01} for name in METRICS}
+    episodes = {name: [xi if name == "xi" else 0.5] * 3 for name in METRICS}
     spec = RunSpec(experiment="pois", label=label, algo=algo, scene=scene, setting=setting)
-    return RunResult(spec=spec, metrics=metrics, episodes=3, train=None, curves={}, eval_wall_s=0.0)
+    modes = ("sampled", "greedy") if spec.learned else ("planned",)
+    return RunResult(spec=spec, evaluations={mode: Evaluation(mode, episodes, 0.0) for mode in modes}, train=None,
+                     curves={})
 
 
 def test_sweep_report_fills_in_the_paper_where_the_setting_matches(tmp_path):
@@ -125,10 +143,14 @@ def test_sweep_report_fills_in_the_paper_where_the_setting_matches(tmp_path):
                               machine=machine_info("cpu"), wall_s=1.0, runs=runs)
     report = render_report(result, [], tmp_path)
     line = next(row for row in report.splitlines() if row.startswith("| P=475, U=2, snr0=15 | xi"))
-    assert "2.070" in line and format_mean_std(runs[2].metrics["xi"], "xi") in line  # paper 2.07, ours 2.475
+    ours = result.row("DRL-DisasterVC(3D)", P=475)
+    assert "2.070" in line and format_interval(ours.interval("sampled", "xi"), "xi") in line  # paper 2.07, ours 2.475
     kappa = next(row for row in report.splitlines() if row.startswith("| P=475, U=2, snr0=15 | kappa"))
-    assert "0.840" in kappa and "0.500 ± 0.010" in kappa
+    assert "0.840" in kappa and "0.500 [0.500, 0.500]" in kappa
     assert NOT_RUN not in report  # every quoted point is at a setting we ran
+    # the claim about P = 475 is read at the paper's T from the scene: 2.475 is outside 2.07
+    claim = next(row for row in report.splitlines() if row.startswith("| xi(P = 475) = 2.07"))
+    assert "**does not hold**" in claim and "xi, kappa outside our interval" in claim
 
 
 def test_a_report_states_the_scenes_episode_length_where_the_preset_sets_none(tmp_path):
@@ -152,6 +174,7 @@ def test_a_report_states_the_scenes_episode_length_where_the_preset_sets_none(tm
     (["main", "--device", "gpu"], "expected cpu, cuda or cuda:N"),
     (["main", "--env-steps", "0"], "Invalid value for '--env-steps'"),
     (["main", "--jobs", "0"], "Invalid value for '--jobs'"),
+    (["main", "--seeds", "0"], "Invalid value for '--seeds'"),
 ])
 def test_cli_usage_errors_are_clean(args, message, tmp_path):
     result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "out")])
@@ -197,40 +220,79 @@ def _png_size(path: Path) -> tuple[int, int]:
 PAPER_NUMBER_IN_REPORT = {"main": "1.440", "ablation": "1.355", "heads-bk": "1.437", "pois": "2.070",
                           "uvs": "0.540", "snr": "0.830"}
 """One of the paper's numbers each smoke report must show (Table 1, Table 2, the text of 6.3)."""
+CLAIMS_IN_REPORT = {"main": ["beats all five baselines on xi"], "ablation": ["full model beats each ablated"],
+                    "heads-bk": ["xi rises with b_K up to 3", "H = 4 is best"],
+                    "pois": ["at every swept P", "xi(P = 475) = 2.07 and kappa = 0.84"],
+                    "uvs": ["at every swept U", "xi(U = 10)", "energy at U = 6"],
+                    "snr": ["at every swept snr0", "zeta(snr0 = 17)"]}
+"""The paper's claims each report checks (issue 13's list)."""
+NOT_RUN_AT_SMOKE = ("xi(P = 475) = 2.07 and kappa = 0.84", "xi(U = 10)", "energy at U = 6")
+"""Claims at settings outside the smoke grids."""
+SEEDS = {"main": None, "ablation": "1", "heads-bk": "1", "pois": "1", "uvs": "1", "snr": "1"}
+"""--seeds per experiment: main runs the smoke preset's two seeds; the rest one, to stay within the time limit."""
+
+
+def _check_run(run: dict, report: str) -> None:
+    if run["spec"]["algo"] in ("sp-ga", "random"):
+        assert run["train"] is None and run["curves"] == {} and set(run["evaluations"]) == {"planned"}
+        return
+    assert set(run["evaluations"]) == {"sampled", "greedy"}
+    assert all(len(e["episodes"]["xi"]) == SMOKE.eval_episodes for e in run["evaluations"].values())
+    assert run["train"]["env_steps"] >= SMOKE.env_steps and run["train"]["updates"] > 0
+    assert (Path(run["spec"]["run_dir"]) / "checkpoints" / "latest.pth").is_file()
+    assert Path(run["spec"]["run_dir"]).name == f"seed{run['spec']['seed']}"
+    steps = [step for step, _ in run["curves"]["xi"]]
+    assert len(steps) >= 3 and steps == sorted(steps) and steps[-1] <= run["train"]["env_steps"]
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(900)
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
 def test_smoke_preset_end_to_end(experiment, tmp_path):
     out = tmp_path / experiment
-    result = CliRunner().invoke(main, [experiment, "--preset", "smoke", "--out", str(out)])
+    seeds = ["--seeds", SEEDS[experiment]] if SEEDS[experiment] else []
+    result = CliRunner().invoke(main, [experiment, "--preset", "smoke", "--out", str(out), *seeds])
     assert result.exit_code == 0, result.output
     report = (out / "report.md").read_text()
     data = json.loads((out / "results.json").read_text())
-    assert f"`dvc-experiment {experiment} --preset smoke --out {out} --device cpu --seed 0 --jobs 1`" in report
+    command = f"dvc-experiment {experiment} --preset smoke --out {out} --device cpu --seed 0 --jobs 1"
+    assert f"`{command}{' --seeds 1' if seeds else ''}`" in report
     assert PAPER_NUMBER_IN_REPORT[experiment] in report and "far from converged" in report
-    runs = data["runs"]
-    assert len(runs) == len(PLANS[experiment](SMOKE, tmp_path / "plan"))
-    for run in runs:
-        label = run["spec"]["label"]
-        for metric in METRICS:
-            assert format_mean_std(run["metrics"][metric], metric) in report, (label, metric)
-        if run["spec"]["algo"] in ("sp-ga", "random"):
-            assert run["train"] is None and run["curves"] == {}
-            continue
-        assert run["train"]["env_steps"] >= SMOKE.env_steps and run["train"]["updates"] > 0
-        assert (Path(run["spec"]["run_dir"]) / "checkpoints" / "latest.pth").is_file()
-        steps = [step for step, _ in run["curves"]["xi"]]
-        assert len(steps) >= 3 and steps == sorted(steps) and steps[-1] <= run["train"]["env_steps"]
-    if experiment in ("main", "ablation"):  # each table row holds that run's own numbers, in column order
-        for run in runs:
-            row = next(line for line in report.splitlines() if line.startswith(f"| {run['spec']['label']} "))
-            cells = [format_mean_std(run["metrics"][m], m) for m in METRICS]
-            assert re.search(".*".join(re.escape(c) for c in cells), row), row
+    assert "Network of every learned number: `ego`" in report and "serviced radius" in report
+    assert "- Budget: " in report and "an estimate" in report
+    n_seeds = int(SEEDS[experiment] or SMOKE.seeds)
+    plan = PLANS[experiment](SMOKE, tmp_path / "plan")
+    assert len(data["runs"]) == len(expand_seeds(plan, n_seeds)) and len(data["rows"]) == len(plan)
+    for run in data["runs"]:
+        _check_run(run, report)
+    loaded = load_results(out / "results.json")
+    for row in loaded.rows:  # every row's interval, in every mode, is in the report
+        assert len(row.runs) == (n_seeds if row.learned else 1)
+        for mode in ("sampled", "greedy"):
+            for metric in METRICS:
+                assert format_interval(row.interval(mode, metric), metric) in report, (row.label, mode, metric)
+    claims = [line for line in report.splitlines() if line.startswith("| ") and "| **" in line]
+    for claim in CLAIMS_IN_REPORT[experiment]:
+        rows = [line for line in claims if claim in line]
+        assert len(rows) == 2, claim  # sampled and greedy
+        assert all(re.search(r"\| \*\*(holds|does not hold|not resolved)\*\* \|", line) for line in rows), rows
+        if claim in NOT_RUN_AT_SMOKE:
+            assert all("**not resolved**" in line and "not run at" in line for line in rows), rows
+    assert len(data["claims"]) == 2 * len(CLAIMS_IN_REPORT[experiment])
+    assert all("not the paper's task" in c["why"] for c in data["claims"] if c["verdict"] != "not resolved")
+    if experiment in ("main", "ablation"):  # each table row holds that row's own numbers, in column order
+        for row in loaded.rows:
+            name = row.label if row.learned else f"{row.label} (planner)"
+            line = next(line for line in report.splitlines() if line.startswith(f"| {name} "))
+            cells = [format_interval(row.interval("sampled", m), m) for m in METRICS]
+            assert re.search(".*".join(re.escape(c) for c in cells), line), line
+        assert "### Ranking (only where intervals separate)" in report and "- rank 1: **" in report
     plots = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", report)
     # the whole report is a function of results.json: nothing in it comes from elsewhere
-    assert render_report(load_results(out / "results.json"), [out / p for p in plots], out) == report
-    assert "metrics.png" in plots and any(p.startswith("curves") for p in plots)
+    assert render_report(loaded, [out / p for p in plots], out) == report
+    assert any(p.startswith("metrics") for p in plots) and any(p.startswith("curves") for p in plots)
+    if experiment == "heads-bk":
+        assert {"heatmap-sampled.png", "heatmap-greedy.png"} <= set(plots)
     # --report-only renders the same report again from results.json, training nothing
     (out / "report.md").unlink()
     other = "ablation" if experiment != "ablation" else "main"
@@ -240,6 +302,7 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     again = CliRunner().invoke(main, [experiment, "--report-only", "--out", str(out)])
     assert again.exit_code == 0, again.output
     assert (out / "report.md").read_text() == report
+    assert json.loads((out / "results.json").read_text()) == data
     for plot in plots:
         path = out / plot
         width, height = _png_size(path)

@@ -1,13 +1,26 @@
-"""The paper's experiments (section 6): presets, plans of runs, the runner, reports and plots.
+"""The paper's experiments (section 6): presets, plans of runs, the runner, intervals, claims, reports, plots.
 
 ``dvc-experiment main --preset smoke`` is the command line; :func:`run_experiment` the library call.
 """
 
-from disastervc.common.experiments.plans import PLANS, RunSpec
+from disastervc.common.experiments.budget import BudgetEstimate, estimate
+from disastervc.common.experiments.claims import ClaimCheck, check_claims
+from disastervc.common.experiments.plans import PLANS, RunSpec, expand_seeds
 from disastervc.common.experiments.presets import ALL_ALGORITHMS, EXPERIMENTS, PRESETS, CityShape, Preset, get_preset
-from disastervc.common.experiments.runner import ExperimentResult, RunResult, execute_plan, run_experiment
+from disastervc.common.experiments.results import (
+    Evaluation,
+    ExperimentResult,
+    ResultsSchemaError,
+    Row,
+    RunResult,
+    load_results,
+)
+from disastervc.common.experiments.runner import execute_plan, run_experiment
+from disastervc.common.experiments.stats import Interval, bootstrap_interval
 
 __all__ = [
-    "ALL_ALGORITHMS", "EXPERIMENTS", "PLANS", "PRESETS", "CityShape", "ExperimentResult", "Preset", "RunResult",
-    "RunSpec", "execute_plan", "get_preset", "run_experiment",
+    "ALL_ALGORITHMS", "EXPERIMENTS", "PLANS", "PRESETS", "BudgetEstimate", "CityShape", "ClaimCheck", "Evaluation",
+    "ExperimentResult", "Interval", "Preset", "ResultsSchemaError", "Row", "RunResult", "RunSpec",
+    "bootstrap_interval", "check_claims", "estimate", "execute_plan", "expand_seeds", "get_preset", "load_results",
+    "run_experiment",
 ]

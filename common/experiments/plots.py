@@ -1,11 +1,13 @@
 """PNG plots of an experiment, drawn on ``matplotlib.figure.Figure`` objects (Agg, no pyplot state):
 
-* sweeps: zeta, sigma, kappa, xi against the swept variable, one line per algorithm (Figs 4-6),
-  with the points the paper's text quotes as stars;
-* main and ablation: the four metrics as bars, the paper's value as a black tick where it has one;
-* heads-bk: the four metrics against H, one line per b_K, ours solid, Table 2 dashed;
-* learning curves: xi and zeta of the training episodes against env steps, one line per learned run
-  (one figure per setting of a sweep).
+* sweeps: zeta, sigma, kappa, xi against the swept variable, one line per algorithm with its 95%
+  interval band (Figs 4-6), one figure per evaluation mode, the points the paper's text quotes as stars;
+* main and ablation: the four metrics as bars with 95% intervals (sampled and greedy side by side),
+  the paper's value as a black tick where it has one;
+* heads-bk: the H x b_K heat map of xi beside Table 2's, and the four metrics against H, one line per
+  b_K, ours solid with bands, Table 2 dashed;
+* learning curves: xi and zeta of the training episodes against env steps, per learned row the mean
+  over its seeds with a band from the lowest to the highest seed (one figure per setting of a sweep).
 """
 
 from __future__ import annotations
@@ -16,7 +18,8 @@ import numpy as np
 from matplotlib.figure import Figure
 
 from disastervc.common.experiments.reference import table1_row, table2_cell, text_figures
-from disastervc.common.experiments.runner import CURVE_METRICS, ExperimentResult, RunResult
+from disastervc.common.experiments.results import ExperimentResult, Row, RunResult
+from disastervc.common.experiments.runner import CURVE_METRICS
 
 GRID_METRICS = (("zeta", "Data collection ratio ζ"), ("sigma", "Dropout ratio σ"),
                 ("kappa", "Geographical fairness κ"), ("xi", "Energy efficiency ξ"))
@@ -53,25 +56,31 @@ def _save(figure: Figure, path: Path) -> Path:
     return path
 
 
-def sweep_plot(result: ExperimentResult, path: Path) -> Path:
-    """Figs 4-6: each metric against the swept variable, one line (± std band) per algorithm."""
+def _band(rows: list[Row], mode: str, metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    intervals = [row.interval(mode, metric) for row in rows]
+    return (np.array([i.mean for i in intervals]), np.array([i.low for i in intervals]),
+            np.array([i.high for i in intervals]))
+
+
+def sweep_plot(result: ExperimentResult, path: Path, mode: str) -> Path:
+    """Figs 4-6: each metric against the swept variable, one line per algorithm with its 95% interval band."""
     variable = result.sweep_variable
     assert variable is not None
-    labels = list(dict.fromkeys(run.spec.label for run in result.runs))
-    title = f"{AXIS_NAMES[variable]} ({FIGURES[variable]} of the paper), {result.preset.name} preset"
+    labels = list(dict.fromkeys(row.label for row in result.rows))
+    title = (f"{AXIS_NAMES[variable]} ({FIGURES[variable]} of the paper), {result.preset.name} preset, "
+             f"learned policies {mode}; bands: 95% intervals")
     figure, axes = _grid_figure(title)
     quoted = [f for f in text_figures(variable) if f.is_point and f.metric in dict(GRID_METRICS)]
+    grid = [row.setting[variable] for row in result.rows]
     for ax, (metric, name) in zip(axes, GRID_METRICS, strict=True):
         for index, label in enumerate(labels):
-            runs = sorted((r for r in result.runs if r.spec.label == label), key=lambda r: r.spec.setting[variable])
-            x = np.array([r.spec.setting[variable] for r in runs], dtype=float)
-            mean = np.array([r.metrics[metric]["mean"] for r in runs])
-            std = np.array([r.metrics[metric]["std"] for r in runs])
+            rows = sorted((r for r in result.rows if r.label == label), key=lambda r: r.setting[variable])
+            x = np.array([r.setting[variable] for r in rows], dtype=float)
+            mean, low, high = _band(rows, mode, metric)
             # overlapping lines (untrained policies often tie) stay visible as nested markers
             ax.plot(x, mean, marker=MARKERS[index % len(MARKERS)], markersize=11 - index, linewidth=2.2 - 0.2 * index,
                     color=_colour(label, index), label=label)
-            ax.fill_between(x, mean - std, mean + std, color=_colour(label, index), alpha=0.12, linewidth=0)
-        grid = [run.spec.setting[variable] for run in result.runs]
+            ax.fill_between(x, low, high, color=_colour(label, index), alpha=0.15, linewidth=0)
         for figure_quote in (f for f in quoted if f.metric == metric):
             at = figure_quote.fixed.get(variable, np.nan)
             if not min(grid) <= at <= max(grid):
@@ -101,23 +110,32 @@ def _legend_once(figure: Figure, axes: np.ndarray) -> None:
 
 
 def bars_plot(result: ExperimentResult, path: Path) -> Path:
-    """Main and ablation: the four metrics as bars (± std), the paper's value as a black tick."""
-    figure, axes = _grid_figure(f"{result.experiment} ({result.preset.name} preset): ours (bars) and "
-                                "the paper (black ticks)")
-    labels = [run.spec.label for run in result.runs]
+    """Main and ablation: the four metrics as bars with 95% intervals, one bar per mode of a learned row
+    (sampled solid, greedy hatched), one for a planner; the paper's value as a black tick."""
+    modes = result.modes
+    figure, axes = _grid_figure(f"{result.experiment} ({result.preset.name} preset): ours (bars, 95% intervals; "
+                                f"{' / '.join(modes)} for learned rows) and the paper (black ticks)")
+    rows = result.rows
+    labels = [row.label for row in rows]
+    width = 0.8 / len(modes)
     for ax, (metric, name) in zip(axes, GRID_METRICS, strict=True):
-        x = np.arange(len(result.runs))
-        means = [run.metrics[metric]["mean"] for run in result.runs]
-        stds = [run.metrics[metric]["std"] for run in result.runs]
-        ax.bar(x, means, yerr=stds, capsize=4, color=[_colour(label, i) for i, label in enumerate(labels)])
-        for i, run in enumerate(result.runs):
-            paper = _paper_row(result, run)
+        shown: list[float] = []
+        for i, row in enumerate(rows):
+            row_modes = modes if row.learned else modes[:1]
+            for j, mode in enumerate(row_modes):
+                interval = row.interval(mode, metric)
+                offset = (j - (len(row_modes) - 1) / 2) * width
+                ax.bar(i + offset, interval.mean, width=width * 0.95, color=_colour(row.label, i),
+                       hatch="//" if mode == "greedy" else None, edgecolor="black" if mode == "greedy" else None,
+                       yerr=[[interval.mean - interval.low], [interval.high - interval.mean]], capsize=3)
+                shown.append(interval.mean)
+            paper = _paper_row(result, row)
             if paper is not None:
                 ax.hlines(paper[metric], i - 0.4, i + 0.4, colors="black", linewidth=2.5)
-        ax.set_xticks(x, labels, rotation=20, ha="right", fontsize=9)
-        shown = [v for v in means if v > 0] + [p[metric] for run in result.runs
-                                               if (p := _paper_row(result, run)) is not None]
-        if metric == "xi" and shown and max(shown) > LOG_SPREAD * min(shown):
+                shown.append(paper[metric])
+        ax.set_xticks(np.arange(len(rows)), labels, rotation=20, ha="right", fontsize=9)
+        positive = [v for v in shown if v > 0]
+        if metric == "xi" and positive and max(positive) > LOG_SPREAD * min(positive):
             ax.set_yscale("log")  # xi spans orders of magnitude: on a linear axis the small bars vanish
             name += " (log scale)"
         ax.set_ylabel(name)
@@ -125,23 +143,24 @@ def bars_plot(result: ExperimentResult, path: Path) -> Path:
     return _save(figure, path)
 
 
-def _paper_row(result: ExperimentResult, run: RunResult) -> dict[str, float] | None:
+def _paper_row(result: ExperimentResult, row: Row) -> dict[str, float] | None:
     if result.experiment == "ablation":
-        return table1_row(run.spec.label)
-    return table1_row("DRL-DisasterVC(3D)") if run.spec.algo == "drl-disastervc" else None
+        return table1_row(row.label)
+    return table1_row("DRL-DisasterVC(3D)") if row.spec.algo == "drl-disastervc" else None
 
 
-def heads_bk_plot(result: ExperimentResult, path: Path) -> Path:
-    """Table 2 as lines: each metric against H, one colour per b_K; ours solid, the paper's dashed."""
-    figure, axes = _grid_figure(f"heads-bk ({result.preset.name} preset): ours solid, the paper dashed")
-    b_ks = sorted({int(run.spec.setting["b_K"]) for run in result.runs})
+def heads_bk_plot(result: ExperimentResult, path: Path, mode: str) -> Path:
+    """Table 2 as lines: each metric against H, one colour per b_K (95% interval band); the paper dashed."""
+    figure, axes = _grid_figure(f"heads-bk ({result.preset.name} preset, {mode}): ours solid with 95% "
+                                "intervals, the paper dashed")
+    b_ks = sorted({int(row.setting["b_K"]) for row in result.rows})
     for ax, (metric, name) in zip(axes, GRID_METRICS, strict=True):
         for index, b_k in enumerate(b_ks):
-            runs = sorted((r for r in result.runs if int(r.spec.setting["b_K"]) == b_k),
-                          key=lambda r: r.spec.setting["H"])
-            heads = [int(r.spec.setting["H"]) for r in runs]
-            ax.plot(heads, [r.metrics[metric]["mean"] for r in runs], marker="o", color=f"C{index}",
-                    label=f"ours b_K={b_k}")
+            rows = sorted((r for r in result.rows if int(r.setting["b_K"]) == b_k), key=lambda r: r.setting["H"])
+            heads = [int(r.setting["H"]) for r in rows]
+            mean, low, high = _band(rows, mode, metric)
+            ax.plot(heads, mean, marker="o", color=f"C{index}", label=f"ours b_K={b_k}")
+            ax.fill_between(heads, low, high, color=f"C{index}", alpha=0.15, linewidth=0)
             paper = [(h, cell[metric]) for h in (1, 2, 4, 8, 16) if (cell := table2_cell(h, b_k))]
             if paper:
                 ax.plot(*zip(*paper, strict=True), linestyle="--", marker="x", color=f"C{index}",
@@ -155,21 +174,78 @@ def heads_bk_plot(result: ExperimentResult, path: Path) -> Path:
     return _save(figure, path)
 
 
-def curves_plot(runs: list[RunResult], title: str, path: Path) -> Path | None:
-    """xi and zeta of the training episodes against env steps, one line per learned run."""
-    learned = [run for run in runs if run.curves]
+def heatmap_plot(result: ExperimentResult, path: Path, mode: str) -> Path:
+    """Table 2 as the paper prints it: xi over H (columns) x b_K (rows), ours beside Table 2's; each cell of
+    ours reads mean and [95% interval]; cells not run are blank."""
+    heads = sorted({int(row.setting["H"]) for row in result.rows} | {1, 2, 4, 8, 16})
+    b_ks = sorted({int(row.setting["b_K"]) for row in result.rows} | {1, 2, 3, 4})
+    ours = np.full((len(b_ks), len(heads)), np.nan)
+    paper = np.full_like(ours, np.nan)
+    texts: dict[tuple[int, int], str] = {}
+    for row in result.rows:
+        i, j = b_ks.index(int(row.setting["b_K"])), heads.index(int(row.setting["H"]))
+        interval = row.interval(mode, "xi")
+        ours[i, j] = interval.mean
+        texts[(i, j)] = f"{interval.mean:.3g}\n[{interval.low:.3g}, {interval.high:.3g}]"
+    for i, b_k in enumerate(b_ks):
+        for j, h in enumerate(heads):
+            if (cell := table2_cell(h, b_k)) is not None:
+                paper[i, j] = cell["xi"]
+    figure = Figure(figsize=(13, 5.2), layout="constrained")
+    axes = figure.subplots(1, 2)
+    figure.suptitle(f"Energy efficiency ξ over H x b_K ({result.preset.name} preset, {mode}; Table 2 beside)",
+                    fontsize=13)
+    for ax, values, title, cell_text in ((axes[0], ours, "ours: mean [95% interval]", texts),
+                                         (axes[1], paper, "the paper (Table 2)", None)):
+        image = ax.imshow(np.ma.masked_invalid(values), cmap="viridis", aspect="auto")
+        figure.colorbar(image, ax=ax, shrink=0.85)
+        for (i, j), value in np.ndenumerate(values):
+            if np.isfinite(value):
+                text = cell_text[(i, j)] if cell_text is not None else f"{value:.3f}"
+                ax.text(j, i, text, ha="center", va="center", fontsize=8, color="white")
+        ax.set_xticks(range(len(heads)), [f"H={h}" for h in heads])
+        ax.set_yticks(range(len(b_ks)), [f"b_K={k}" for k in b_ks])
+        ax.set_title(title)
+    return _save(figure, path)
+
+
+def _seed_band(runs: list[RunResult], metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The seeds' curves on a common env-step grid: (steps, mean, min, max); None without points."""
+    curves = [np.asarray(run.curves.get(metric, []), dtype=float).reshape(-1, 2) for run in runs]
+    curves = [c for c in curves if len(c)]
+    if not curves:
+        return None
+    start, stop = max(c[0, 0] for c in curves), min(c[-1, 0] for c in curves)
+    if len(curves) == 1 or stop <= start:
+        c = curves[0]
+        return c[:, 0], c[:, 1], c[:, 1], c[:, 1]
+    steps = np.linspace(start, stop, 60)
+    stacked = np.stack([np.interp(steps, c[:, 0], c[:, 1]) for c in curves])
+    return steps, stacked.mean(axis=0), stacked.min(axis=0), stacked.max(axis=0)
+
+
+def curves_plot(rows: list[Row], title: str, path: Path) -> Path | None:
+    """xi and zeta of the training episodes against env steps: per learned row the mean over its seeds and
+    a band from the lowest to the highest seed."""
+    learned = [row for row in rows if row.learned and any(run.curves for run in row.runs)]
     if not learned:
         return None
     figure = Figure(figsize=(12, 4.8), layout="constrained")
     axes = figure.subplots(1, len(CURVE_METRICS))
-    figure.suptitle(f"{title}: mean of the latest 20 training episodes", fontsize=13)
+    figure.suptitle(f"{title}: mean of the latest 20 training episodes; line: mean over seeds, band: "
+                    "lowest to highest seed", fontsize=12)
     names = {"xi": "Energy efficiency ξ", "zeta": "Data collection ratio ζ"}
     for ax, metric in zip(np.atleast_1d(axes), CURVE_METRICS, strict=True):
-        for index, run in enumerate(learned):
-            points = np.asarray(run.curves.get(metric, []), dtype=float).reshape(-1, 2)
-            ax.plot(points[:, 0], points[:, 1], marker="." if len(points) < 30 else None,
-                    linestyle=("-", "--", ":")[index // len(OTHER_COLOURS) % 3],
-                    color=_colour(run.spec.label, index), label=run.spec.label)
+        for index, row in enumerate(learned):
+            band = _seed_band(row.runs, metric)
+            if band is None:
+                continue
+            steps, mean, low, high = band
+            colour = _colour(row.label, index)
+            ax.plot(steps, mean, marker="." if len(steps) < 30 else None,
+                    linestyle=("-", "--", ":")[index // len(OTHER_COLOURS) % 3], color=colour,
+                    label=f"{row.label} ({len(row.runs)} seed{'s' if len(row.runs) != 1 else ''})")
+            ax.fill_between(steps, low, high, color=colour, alpha=0.15, linewidth=0)
         ax.set_xlabel("Env steps (all envs)")
         ax.set_ylabel(names[metric])
         ax.grid(alpha=0.3)
@@ -183,16 +259,19 @@ def write_plots(result: ExperimentResult, out: Path) -> list[Path]:
     tag = f"{result.experiment} ({result.preset.name} preset)"
     if result.sweep_variable is not None:
         variable = result.sweep_variable
-        written.append(sweep_plot(result, out / "metrics.png"))
-        for value in sorted({run.spec.setting[variable] for run in result.runs}):
-            runs = [run for run in result.runs if run.spec.setting[variable] == value]
-            written.append(curves_plot(runs, f"Learning curves, {tag}, {variable} = {value:g}",
+        written += [sweep_plot(result, out / f"metrics-{mode}.png", mode) for mode in result.modes]
+        for value in sorted({row.setting[variable] for row in result.rows}):
+            rows = [row for row in result.rows if row.setting[variable] == value]
+            written.append(curves_plot(rows, f"Learning curves, {tag}, {variable} = {value:g}",
                                        out / f"curves-{variable}{value:g}.png"))
+    elif result.experiment == "heads-bk":
+        written += [heatmap_plot(result, out / f"heatmap-{mode}.png", mode) for mode in result.modes]
+        written += [heads_bk_plot(result, out / f"metrics-{mode}.png", mode) for mode in result.modes]
+        written.append(curves_plot(result.rows, f"Learning curves, {tag}", out / "curves.png"))
     else:
-        written.append(heads_bk_plot(result, out / "metrics.png") if result.experiment == "heads-bk"
-                       else bars_plot(result, out / "metrics.png"))
-        written.append(curves_plot(result.runs, f"Learning curves, {tag}", out / "curves.png"))
+        written.append(bars_plot(result, out / "metrics.png"))
+        written.append(curves_plot(result.rows, f"Learning curves, {tag}", out / "curves.png"))
     return [path for path in written if path is not None]
 
 
-__all__ = ["bars_plot", "curves_plot", "heads_bk_plot", "sweep_plot", "write_plots"]
+__all__ = ["bars_plot", "curves_plot", "heads_bk_plot", "heatmap_plot", "sweep_plot", "write_plots"]

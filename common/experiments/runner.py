@@ -9,7 +9,6 @@ expected cost.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 import platform
@@ -18,7 +17,6 @@ import sys
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor, as_completed
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from multiprocessing import get_context
 from pathlib import Path
@@ -28,87 +26,23 @@ import numpy as np
 import torch
 
 from disastervc.common.evaluation import METRIC_NAMES, evaluate, make_policy_factory
-from disastervc.common.experiments.plans import PLANS, SWEEP_VARIABLES, RunSpec
-from disastervc.common.experiments.presets import EXPERIMENTS, CityShape, Preset
+from disastervc.common.experiments.budget import run_cost_s
+from disastervc.common.experiments.plans import PLANS, RunSpec, expand_seeds
+from disastervc.common.experiments.presets import EXPERIMENTS, PLANNER_MODE, Preset
+from disastervc.common.experiments.results import (
+    Evaluation,
+    ExperimentResult,
+    ResultsSchemaError,
+    RunResult,
+    load_results,
+    preset_from_dict,
+)
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.learned_policies import register_learned_policies
 from disastervc.common.training.serial import SerialTrainer
 
 CURVE_METRICS = ("xi", "zeta")
 """Learning curves kept per learned run: the trainer's ``episode/<metric>`` scalars against env steps."""
-_SECONDS_PER_STEP = {"impact": 1 / 930, "ca2c": 1 / 1650, "impala": 1 / 1800}
-_DRL_SECONDS_PER_STEP = {(True, True): 1 / 100, (False, True): 1 / 400, (True, False): 1 / 570,
-                         (False, False): 1 / 900}
-"""Measured serial-trainer cost on city-earthquake (2 idle cores; drl-disastervc keyed by (use_pc,
-use_mhra)), used only to weight the ETA."""
-
-
-@dataclass
-class RunResult:
-    """One (setting, algorithm): the evaluation's summaries, training counters and curves."""
-
-    spec: RunSpec
-    metrics: dict[str, dict[str, float]]
-    """metric -> {"mean", "std"} over the evaluation episodes (METRIC_NAMES)."""
-    episodes: int
-    train: dict[str, Any] | None
-    """env_steps, updates, episodes, wall_s of the training run; None for planners."""
-    curves: dict[str, list[list[float]]]
-    """metric -> [[env_steps, value], ...] from the run's TensorBoard files (empty for planners)."""
-    eval_wall_s: float
-
-    def to_json_dict(self) -> dict[str, Any]:
-        return {"spec": dataclasses.asdict(self.spec), "metrics": self.metrics, "episodes": self.episodes,
-                "train": self.train, "curves": self.curves, "eval_wall_s": self.eval_wall_s}
-
-
-@dataclass
-class ExperimentResult:
-    """Everything the report and the plots are made from (also ``results.json``)."""
-
-    experiment: str
-    preset: Preset
-    command: str
-    machine: dict[str, Any]
-    started_utc: str
-    wall_s: float
-    runs: list[RunResult]
-
-    @property
-    def sweep_variable(self) -> str | None:
-        return SWEEP_VARIABLES.get(self.experiment)
-
-    def to_json_dict(self) -> dict[str, Any]:
-        return {"experiment": self.experiment, "preset": self.preset.to_dict(), "command": self.command,
-                "machine": self.machine, "started_utc": self.started_utc, "wall_s": self.wall_s,
-                "sweep_variable": self.sweep_variable, "runs": [run.to_json_dict() for run in self.runs]}
-
-
-def preset_from_dict(values: dict[str, Any]) -> Preset:
-    """Inverse of :meth:`Preset.to_dict` (JSON lists back to tuples)."""
-    fields = dict(values)
-    fields["city"] = CityShape(**{**fields["city"], "workzone_m": tuple(fields["city"]["workzone_m"])})
-    for name in ("poi_grid", "uv_grid", "snr_grid_db", "heads_grid", "bk_grid"):
-        fields[name] = tuple(fields[name])
-    fields["algo_overrides"] = tuple((k, tuple(v) if isinstance(v, list) else v)
-                                     for k, v in fields["algo_overrides"].items())
-    return Preset(**fields)
-
-
-def _spec_from_dict(values: dict[str, Any]) -> RunSpec:
-    overrides = {k: tuple(v) if isinstance(v, list) else v for k, v in values["algo_overrides"].items()}
-    return RunSpec(**{**values, "algo_overrides": overrides})
-
-
-def load_results(path: Path) -> ExperimentResult:
-    """An ``results.json`` back as the ExperimentResult it was written from (to redraw plots or report)."""
-    data = json.loads(Path(path).read_text())
-    runs = [RunResult(spec=_spec_from_dict(run["spec"]), metrics=run["metrics"], episodes=run["episodes"],
-                      train=run["train"], curves=run["curves"], eval_wall_s=run["eval_wall_s"])
-            for run in data["runs"]]
-    return ExperimentResult(experiment=data["experiment"], preset=preset_from_dict(data["preset"]),
-                            command=data["command"], machine=data["machine"], started_utc=data["started_utc"],
-                            wall_s=data["wall_s"], runs=runs)
 
 
 def machine_info(device: str) -> dict[str, Any]:
@@ -151,38 +85,39 @@ def _train(spec: RunSpec, preset: Preset, device: str, seed: int, show_progress:
             "wall_s": summary.wall_s, "training_episodes": summary.training_episodes}
 
 
-def execute_run(spec: RunSpec, preset: Preset, device: str = "cpu", seed: int = 0,
-                show_progress: bool = False) -> RunResult:
-    """Train (learned algorithms) then evaluate ``preset.eval_episodes`` episodes from seed ``seed``."""
-    train = None
-    curves: dict[str, list[list[float]]] = {}
+def _evaluate(spec: RunSpec, preset: Preset, mode: str, seed: int, device: str) -> Evaluation:
     if spec.learned:
-        register_learned_policies()
-        train = _train(spec, preset, device, seed, show_progress)
-        curves = read_curves(Path(spec.run_dir) / "tb")
         factory = make_policy_factory(spec.algo, checkpoint=Path(spec.run_dir) / "checkpoints" / "latest.pth",
-                                      device=device)
+                                      device=device, options={"greedy": mode == "greedy"})
     else:
         factory = make_policy_factory(spec.algo)
     started = time.perf_counter()
     result = evaluate(factory, spec.scene, episodes=preset.eval_episodes, seed=seed, params=spec.sim_params,
                       progress=False, algo=spec.algo)
-    metrics = {name: {"mean": result.summary(name).mean, "std": result.summary(name).std} for name in METRIC_NAMES}
-    return RunResult(spec=spec, metrics=metrics, episodes=len(result.episodes), train=train, curves=curves,
-                     eval_wall_s=time.perf_counter() - started)
+    episodes = {name: [float(getattr(episode, name)) for episode in result.episodes] for name in METRIC_NAMES}
+    return Evaluation(mode=mode, episodes=episodes, wall_s=time.perf_counter() - started)
+
+
+def execute_run(spec: RunSpec, preset: Preset, device: str = "cpu", seed: int = 0,
+                show_progress: bool = False) -> RunResult:
+    """Train a learned spec (at ``spec.seed``, else ``seed``) and evaluate it in every mode of
+    ``preset.eval_modes``, or evaluate a planner once; every evaluation runs episodes ``seed`` ...
+    ``seed + eval_episodes - 1``, so all policies face the same episodes."""
+    train = None
+    curves: dict[str, list[list[float]]] = {}
+    if not spec.learned:
+        return RunResult(spec=spec, evaluations={PLANNER_MODE: _evaluate(spec, preset, PLANNER_MODE, seed, device)},
+                         train=None, curves={})
+    register_learned_policies()
+    train = _train(spec, preset, device, seed if spec.seed is None else spec.seed, show_progress)
+    curves = read_curves(Path(spec.run_dir) / "tb")
+    evaluations = {mode: _evaluate(spec, preset, mode, seed, device) for mode in preset.eval_modes}
+    return RunResult(spec=spec, evaluations=evaluations, train=train, curves=curves)
 
 
 def estimated_cost_s(spec: RunSpec, preset: Preset) -> float:
-    """Rough seconds for a run, to weight the ETA (ratios matter, not the scale)."""
-    eval_s = preset.eval_episodes * (preset.T or 400) * 0.002
-    if not spec.learned:
-        return eval_s
-    if spec.algo == "drl-disastervc":
-        key = (bool(spec.algo_overrides.get("use_pc", True)), bool(spec.algo_overrides.get("use_mhra", True)))
-        per_step = _DRL_SECONDS_PER_STEP[key]
-    else:
-        per_step = _SECONDS_PER_STEP[spec.algo]
-    return 2.0 + preset.env_steps * per_step + 4 * eval_s  # 2 s: building envs and models
+    """Rough seconds for one run (one seed), to weight the ETA (see :mod:`.budget`)."""
+    return run_cost_s(spec, preset)
 
 
 class ProgressLog:
@@ -260,39 +195,54 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
     return [result for result in results if result is not None]
 
 
-def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cpu", seed: int = 0,
-                   jobs: int = 1, command: str = "", log: Callable[[str], None] | None = None,
-                   show_progress: bool | None = None) -> ExperimentResult:
-    """Plan, run, and write ``out/results.json``, ``out/report.md`` and the plots."""
+def write_results(result: ExperimentResult, out: Path) -> None:
+    """``out/results.json`` (with every row's intervals and the claims' verdicts), the plots, the report."""
+    from disastervc.common.experiments.claims import check_claims
     from disastervc.common.experiments.plots import write_plots
     from disastervc.common.experiments.report import write_report
 
+    document = {**result.to_json_dict(), "claims": [claim.to_json_dict() for claim in check_claims(result)]}
+    (out / "results.json").write_text(json.dumps(document, indent=1, allow_nan=False) + "\n")
+    write_report(result, out / "report.md", write_plots(result, out))
+
+
+def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cpu", seed: int = 0,
+                   jobs: int = 1, command: str = "", log: Callable[[str], None] | None = None,
+                   show_progress: bool | None = None) -> ExperimentResult:
+    """Plan, run every seed, and write ``out/results.json``, ``out/report.md`` and the plots.
+
+    ``seed``: the first training seed (learned rows train at ``seed`` ... ``seed + preset.seeds - 1``)
+    and the seed of evaluation episode 0 of every policy.
+    """
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; known: {', '.join(EXPERIMENTS)}")
+    preset = preset.for_experiment(experiment)
     out.mkdir(parents=True, exist_ok=True)
     started_utc = datetime.now(UTC).isoformat(timespec="seconds")
     started = time.perf_counter()
-    specs = PLANS[experiment](preset, out)
+    specs = expand_seeds(PLANS[experiment](preset, out), preset.seeds, first_seed=seed)
     runs = execute_plan(specs, preset, device=device, seed=seed, jobs=jobs, log=log, show_progress=show_progress)
     result = ExperimentResult(experiment=experiment, preset=preset, command=command, machine=machine_info(device),
-                              started_utc=started_utc, wall_s=time.perf_counter() - started, runs=runs)
-    (out / "results.json").write_text(json.dumps(result.to_json_dict(), indent=1, allow_nan=False) + "\n")
-    plots = write_plots(result, out)
-    write_report(result, out / "report.md", plots)
+                              started_utc=started_utc, wall_s=time.perf_counter() - started, runs=runs,
+                              eval_seed=seed)
+    write_results(result, out)
     return result
 
 
 def rewrite_report(out: Path, experiment: str) -> ExperimentResult:
-    """Render ``out/report.md`` and the plots again from ``out/results.json`` (nothing is trained);
-    a ValueError, before anything is written, if that file holds another experiment."""
-    from disastervc.common.experiments.plots import write_plots
-    from disastervc.common.experiments.report import write_report
-
+    """Render ``out/report.md``, the plots and results.json's derived parts (intervals, claims) again from
+    ``out/results.json`` (nothing is trained); a ValueError, before anything is written, if that file holds
+    another experiment or an older schema."""
     path = out / "results.json"
     if not path.exists():
         raise FileNotFoundError(f"no {path}: run the experiment first")
     result = load_results(path)
     if result.experiment != experiment:
         raise ValueError(f"it holds the {result.experiment!r} experiment, not {experiment!r}")
-    write_report(result, out / "report.md", write_plots(result, out))
+    write_results(result, out)
     return result
+
+
+__all__ = ["CURVE_METRICS", "Evaluation", "ExperimentResult", "ResultsSchemaError", "RunResult", "estimated_cost_s",
+           "execute_plan", "execute_run", "load_results", "machine_info", "preset_from_dict", "read_curves",
+           "rewrite_report", "run_experiment", "write_results"]

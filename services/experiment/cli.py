@@ -45,14 +45,17 @@ def _check_writable(out: Path) -> Path:
     return out
 
 
-def _resolve_preset(name: str, env_steps: int | None, eval_episodes: int | None) -> Preset:
-    preset = get_preset(name)
-    changes = {k: v for k, v in (("env_steps", env_steps), ("eval_episodes", eval_episodes)) if v is not None}
+def _resolve_preset(name: str, experiment: str, env_steps: int | None, eval_episodes: int | None,
+                    seeds: int | None) -> Preset:
+    """The preset as ``experiment`` runs it (its per-experiment budget), then the command line's overrides."""
+    preset = get_preset(name).for_experiment(experiment)
+    changes = {k: v for k, v in (("env_steps", env_steps), ("eval_episodes", eval_episodes), ("seeds", seeds))
+               if v is not None}
     return preset.replace(**changes) if changes else preset
 
 
 def _command_line(experiment: str, preset: str, out: Path, device: str, seed: int, jobs: int,
-                  env_steps: int | None, eval_episodes: int | None) -> str:
+                  env_steps: int | None, eval_episodes: int | None, seeds: int | None = None) -> str:
     """The full command, every option spelled out, so the report's line reproduces the run."""
     words = ["dvc-experiment", experiment, "--preset", preset, "--out", str(out), "--device", device,
              "--seed", str(seed), "--jobs", str(jobs)]
@@ -60,6 +63,8 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
         words += ["--env-steps", str(env_steps)]
     if eval_episodes is not None:
         words += ["--eval-episodes", str(eval_episodes)]
+    if seeds is not None:
+        words += ["--seeds", str(seeds)]
     return shlex.join(words)
 
 
@@ -67,25 +72,30 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
 @version_option
 @click.argument("experiment", type=click.Choice(EXPERIMENTS))
 @click.option("--preset", "preset_name", type=click.Choice(tuple(PRESETS)), default="smoke", show_default=True,
-              help="Scale: smoke (minutes, CI), cpu (150k env steps per run: main or ablation about half an hour "
-                   "on 2 cores with --jobs 2, see docs/results), paper (the paper's; GPU).")
+              help="Scale: smoke (minutes, CI), cpu (2 cores: each experiment up to about 120 min, estimated, "
+                   "its budget stated in its report; the earlier one-seed, 10-episode cpu preset took about half an "
+                   "hour for main or ablation), paper (the paper's; GPU).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (default experiments/EXPERIMENT-PRESET).")
 @click.option("--device", default="cpu", show_default=True, help="Learner and evaluation device: cpu, cuda, cuda:N.")
 @click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True,
-              help="Seed of every training run and of evaluation episode 0.")
+              help="First training seed (learned rows train at SEED .. SEED + seeds - 1) and the seed of "
+                   "evaluation episode 0 of every policy.")
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Runs at once, in worker processes (each gets cpu_count / jobs torch threads).")
 @click.option("--env-steps", type=click.IntRange(min=1), default=None,
               help="Override the preset's env steps per training run.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
               help="Override the preset's evaluation episodes per run.")
+@click.option("--seeds", type=click.IntRange(min=1), default=None,
+              help="Override the preset's training seeds per learned row (planners are evaluated once).")
 @click.option("--train-progress/--no-train-progress", default=None,
               help="Draw each trainer's own progress bar (default: the preset's choice).")
 @click.option("--report-only", is_flag=True,
               help="Train nothing: render report.md and the plots again from OUT/results.json.")
 def main(experiment: str, preset_name: str, out: Path | None, device: str, seed: int, jobs: int,
-         env_steps: int | None, eval_episodes: int | None, train_progress: bool | None, report_only: bool) -> None:
+         env_steps: int | None, eval_episodes: int | None, seeds: int | None, train_progress: bool | None,
+         report_only: bool) -> None:
     """Run EXPERIMENT (main, ablation, heads-bk, pois, uvs or snr) and write its report."""
     device = _check_device(device)
     out = _check_writable(out if out is not None else Path("experiments") / f"{experiment}-{preset_name}")
@@ -97,10 +107,10 @@ def main(experiment: str, preset_name: str, out: Path | None, device: str, seed:
         click.echo(f"wrote {out / 'report.md'} and the plots from {out / 'results.json'}")
         return
     try:
-        preset = _resolve_preset(preset_name, env_steps, eval_episodes)
+        preset = _resolve_preset(preset_name, experiment, env_steps, eval_episodes, seeds)
     except ValueError as exc:
         raise click.UsageError(str(exc)) from None
-    command = _command_line(experiment, preset_name, out, device, seed, jobs, env_steps, eval_episodes)
+    command = _command_line(experiment, preset_name, out, device, seed, jobs, env_steps, eval_episodes, seeds)
     click.echo(f"{command}\n", err=True)
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops as Ctrl-C does
     try:
