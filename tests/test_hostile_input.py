@@ -376,6 +376,12 @@ def test_actor_rejects_hostile_weights_then_loads_good_ones(tmp_path: Path, cont
         frames = recv_message(sink, 10_000)
         assert frames is not None
         assert set(decode(frames, trajectory_schema(OBS_SHAPE, N_ACTION_COMPONENTS)).arrays["weight_version"]) == {7}
+        # weights over twice the policy's size are refused whole (and the good ones stay in place)
+        before = rejected(samples)["too_large"]
+        huge = {**good, "padding": np.zeros(16 * 2**20, dtype=np.float32)}
+        samples = publish_until(lambda s: rejected(s)["too_large"] > before, lambda: [
+            [bytes(f) for f in encode("weights", huge, {"version": 9}, seq(), "learner/fake")]], 30, "a too_large")
+        assert version(samples) == 7
         assert actor.stop() == 0
     finally:
         pub.close(linger=0)

@@ -26,7 +26,7 @@ from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
-from disastervc.common.wire.schemas import weights_schema
+from disastervc.common.wire.schemas import DecodeLimits, weights_schema
 from disastervc.common.wire.security import load_service_keys
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 
@@ -55,14 +55,18 @@ class ActorService:
         self.worker = RolloutWorker(envs, self.policy, self.algo.unroll_length, seed=train.seed * 1000 + actor_id)
         self.context: zmq.Context = zmq.Context.instance()
         self.keys = load_service_keys(cluster, client="actor")  # None: no CURVE (every endpoint on loopback)
+        # no frame cap below the socket's: libzmq would end this connection for good (no reconnect after a
+        # protocol error), leaving the actor without weights; decode still holds a message to the policy's size
         self.sub = make_socket(self.context, zmq.SUB, cluster.sockets, connect=cluster.weights, security=self.keys)
+        tensor_bytes = sum(t.numel() * t.element_size() for t in self.policy.model.state_dict().values())
         self.push = make_socket(self.context, zmq.PUSH, cluster.sockets, connect=cluster.trajectories,
                                 zmtp_heartbeat=False, security=self.keys)  # the replay pushes back by not reading
         self.sender = sender_id(f"actor{actor_id}")
         self.seq = 0
         self.newest_seen = 0
         self.weights_sender = ""
-        self.schema = weights_schema()
+        header_bytes = DecodeLimits().max_header_bytes
+        self.schema = weights_schema(DecodeLimits(max_message_bytes=2 * (tensor_bytes + header_bytes)))
         self.rejections = RateLimitedLogger(log, interval_s=10.0)
         self._metrics(metrics)
 
