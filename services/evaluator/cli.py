@@ -13,7 +13,7 @@ import json
 import os
 import signal
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +86,21 @@ def _check_output_paths(json_path: Path | None, render_dir: Path | None) -> None
             raise click.BadParameter(f"folder {folder} is not writable", param_hint="--render")
 
 
+def _evaluate_until_stopped(run: Callable[[], EvalResult]) -> EvalResult:
+    """``run()`` under the signal policy: Ctrl-C or SIGTERM ends it with the episodes that finished
+    (``result.interrupted``); before the first one finishes there is nothing to report (exit 130)."""
+    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
+    try:
+        return run()
+    except PolicyError as exc:  # a checkpoint for other observations or actions, found at the first step
+        raise click.UsageError(str(exc)) from None
+    except KeyboardInterrupt:
+        click.echo("interrupted before the first episode finished: nothing to report", err=True)
+        sys.exit(130)
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def _render_first_episode(result: EvalResult, scene: Scene, folder: Path) -> list[Path]:
     from disastervc.common.sim.render import render_trajectory_html, render_trajectory_png
 
@@ -147,18 +162,9 @@ def main(algo: str, checkpoint: Path | None, scene_name: str, episodes: int, see
         factory = make_policy_factory(algo, checkpoint=checkpoint, device=device, options=options)
     except (ConfigError, PolicyError, ValueError, OSError) as exc:
         raise click.UsageError(str(exc)) from None
-    # SIGTERM, as Ctrl-C, ends the evaluation with the episodes that finished
-    previous = signal.signal(signal.SIGTERM, signal.default_int_handler)
-    try:
-        result = evaluate(factory, scene, episodes=episodes, seed=seed, params=overrides, progress=progress,
-                          algo=algo, keep_first_trajectory=render_dir is not None)
-    except PolicyError as exc:
-        raise click.UsageError(str(exc)) from None
-    except KeyboardInterrupt:
-        click.echo("interrupted before the first episode finished: nothing to report", err=True)
-        sys.exit(130)
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+    result = _evaluate_until_stopped(lambda: evaluate(
+        factory, scene, episodes=episodes, seed=seed, params=overrides, progress=progress, algo=algo,
+        keep_first_trajectory=render_dir is not None))
     if result.interrupted:
         click.echo(f"interrupted: the {len(result.episodes)} of {episodes} episodes that finished", err=True)
     click.echo(metrics_table(result))
