@@ -65,7 +65,7 @@ class Progress:
             for handler in logging.getLogger().handlers:
                 if type(handler) is logging.StreamHandler and handler.stream in (sys.stderr, sys.stdout):
                     self._redirected.append((handler, handler.stream))
-                    handler.setStream(_AboveTheBar(handler.stream))  # type: ignore[arg-type]
+                    handler.setStream(_AboveTheBar(handler.stream))
         return self
 
     def __exit__(self, kind: type[BaseException] | None, value: BaseException | None,
