@@ -10,6 +10,7 @@ import struct
 from pathlib import Path
 
 import pytest
+import torch
 from click.testing import CliRunner
 
 from disastervc.common.experiments.claims import format_interval
@@ -172,11 +173,13 @@ def test_a_report_states_the_scenes_episode_length_where_the_preset_sets_none(tm
     (["bogus"], "Invalid value for '{main|ablation|heads-bk|pois|uvs|snr}'"),
     (["main", "--preset", "huge"], "Invalid value for '--preset'"),
     (["main", "--device", "gpu"], "expected cpu, cuda or cuda:N"),
+    (["main", "--device", "cuda"], "torch sees no CUDA device"),
     (["main", "--env-steps", "0"], "Invalid value for '--env-steps'"),
     (["main", "--jobs", "0"], "Invalid value for '--jobs'"),
     (["main", "--seeds", "0"], "Invalid value for '--seeds'"),
 ])
-def test_cli_usage_errors_are_clean(args, message, tmp_path):
+def test_cli_usage_errors_are_clean(args, message, tmp_path, monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)  # as on a CPU-only build of torch
     result = CliRunner().invoke(main, [*args, "--out", str(tmp_path / "out")])
     assert result.exit_code == 2, result.output
     assert message in result.output and "Traceback" not in result.output
@@ -293,6 +296,13 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     assert any(p.startswith("metrics") for p in plots) and any(p.startswith("curves") for p in plots)
     if experiment == "heads-bk":
         assert {"heatmap-sampled.png", "heatmap-greedy.png"} <= set(plots)
+    if experiment == "main":  # Figure 3: the best learned row's episode 0 beside SP's
+        drawn = {picture["algo"]: picture for picture in data["trajectories"]}
+        assert "sp-ga" in drawn and len(drawn) == 2 and all(f"trajectory-{algo}.png" in plots for algo in drawn)
+        best = max((row for row in loaded.rows if row.learned), key=lambda r: r.interval("sampled", "xi").mean)
+        assert best.spec.algo in drawn
+    else:
+        assert data["trajectories"] == []
     # --report-only renders the same report again from results.json, training nothing
     (out / "report.md").unlink()
     other = "ablation" if experiment != "ablation" else "main"

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.figure import Figure
 
+from disastervc.common.evaluation.report import format_number
 from disastervc.common.experiments.reference import table1_row, table2_cell, text_figures
 from disastervc.common.experiments.results import ExperimentResult, Row, RunResult
 from disastervc.common.experiments.runner import CURVE_METRICS
@@ -186,7 +187,8 @@ def heatmap_plot(result: ExperimentResult, path: Path, mode: str) -> Path:
         i, j = b_ks.index(int(row.setting["b_K"])), heads.index(int(row.setting["H"]))
         interval = row.interval(mode, "xi")
         ours[i, j] = interval.mean
-        texts[(i, j)] = f"{interval.mean:.3g}\n[{interval.low:.3g}, {interval.high:.3g}]"
+        texts[(i, j)] = (f"{format_number(interval.mean, 3)}\n[{format_number(interval.low, 3)}, "
+                         f"{format_number(interval.high, 3)}]")
     for i, b_k in enumerate(b_ks):
         for j, h in enumerate(heads):
             if (cell := table2_cell(h, b_k)) is not None:

@@ -271,6 +271,20 @@ def _claims_section(result: ExperimentResult) -> list[str]:
             markdown_table(["claim", "mode", "verdict", "why"], rows), ""]
 
 
+def _trajectory_section(result: ExperimentResult, folder: Path) -> list[str]:
+    if not result.trajectories:
+        return []
+    lines = ["## Trajectories (as the paper's Figure 3)", "",
+             "Evaluation episode 0 of the learned row with the highest mean xi (sampled actions; its best seed) "
+             "beside SP (GA)'s, drawn from the checkpoints when the experiment ran.", ""]
+    for picture in result.trajectories:
+        seed = f", training seed {picture['seed']}" if picture.get("seed") is not None else ""
+        numbers = ", ".join(f"{name} {format_value(float(picture[name]), name)}"
+                            for name in ("zeta", "xi", "energy_kj"))
+        lines += [f"![{picture['label']}{seed}: {numbers}]({picture['path']})", ""]
+    return lines
+
+
 def _runs_table(result: ExperimentResult, folder: Path) -> list[str]:
     rows = []
     for run in result.runs:
@@ -299,7 +313,7 @@ def render_report(result: ExperimentResult, plots: list[Path], folder: Path) -> 
         for plot in plots:
             relative = plot.relative_to(folder) if plot.is_relative_to(folder) else plot
             lines += [f"![{plot.stem}]({relative.as_posix()})", ""]
-    return "\n".join(lines + _runs_table(result, folder))
+    return "\n".join(lines + _trajectory_section(result, folder) + _runs_table(result, folder))
 
 
 def write_report(result: ExperimentResult, path: Path, plots: list[Path]) -> Path:

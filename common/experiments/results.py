@@ -140,6 +140,8 @@ class ExperimentResult:
     eval_seed: int = 0
     """Seed of evaluation episode 0 for every policy (episode i: eval_seed + i)."""
     notes: list[str] = field(default_factory=list)
+    trajectories: list[dict[str, Any]] = field(default_factory=list)
+    """Figure 3's pictures drawn after the runs (:mod:`.trajectories`): label, algo, seed, path, metrics."""
 
     @property
     def sweep_variable(self) -> str | None:
@@ -170,6 +172,7 @@ class ExperimentResult:
         return {"schema": SCHEMA_VERSION, "experiment": self.experiment, "preset": self.preset.to_dict(),
                 "command": self.command, "machine": self.machine, "started_utc": self.started_utc,
                 "wall_s": self.wall_s, "eval_seed": self.eval_seed, "notes": self.notes,
+                "trajectories": self.trajectories,
                 "sweep_variable": self.sweep_variable, "runs": [run.to_json_dict() for run in self.runs],
                 "rows": [row.to_json_dict() for row in self.rows]}
 
@@ -218,4 +221,5 @@ def load_results(path: Path) -> ExperimentResult:
     return ExperimentResult(experiment=data["experiment"], preset=preset_from_dict(data["preset"]),
                             command=data["command"], machine=data["machine"], started_utc=data["started_utc"],
                             wall_s=data["wall_s"], runs=[_run_from_dict(run) for run in data["runs"]],
-                            eval_seed=int(data.get("eval_seed", 0)), notes=list(data.get("notes", [])))
+                            eval_seed=int(data.get("eval_seed", 0)), notes=list(data.get("notes", [])),
+                            trajectories=list(data.get("trajectories", [])))

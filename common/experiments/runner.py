@@ -37,6 +37,7 @@ from disastervc.common.experiments.results import (
     load_results,
     preset_from_dict,
 )
+from disastervc.common.experiments.trajectories import draw_trajectories
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.learned_policies import register_learned_policies
 from disastervc.common.training.serial import SerialTrainer
@@ -225,6 +226,7 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     result = ExperimentResult(experiment=experiment, preset=preset, command=command, machine=machine_info(device),
                               started_utc=started_utc, wall_s=time.perf_counter() - started, runs=runs,
                               eval_seed=seed)
+    result.trajectories = draw_trajectories(result, out, device)
     write_results(result, out)
     return result
 

@@ -86,7 +86,7 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
 @click.option("--env-steps", type=click.IntRange(min=1), default=None,
               help="Override the preset's env steps per training run.")
 @click.option("--eval-episodes", type=click.IntRange(min=1), default=None,
-              help="Override the preset's evaluation episodes per run.")
+              help="Override the preset's evaluation episodes per policy and evaluation mode.")
 @click.option("--seeds", type=click.IntRange(min=1), default=None,
               help="Override the preset's training seeds per learned row (planners are evaluated once).")
 @click.option("--train-progress/--no-train-progress", default=None,
