@@ -38,6 +38,8 @@ def service_options(command: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--metrics-port", type=click.IntRange(min=0, max=65535),
                      help="Serve Prometheus metrics on http://127.0.0.1:PORT/metrics (0: any free port)."),
         click.option("--log-file", type=click.Path(dir_okay=False, path_type=Path), help="Also log to this file."),
+        click.option("--final-metrics", type=click.Path(dir_okay=False, path_type=Path), hidden=True,
+                     help="Write the metrics as the process ends to this file (dvc-cluster up reads them)."),
     ]
     for option in reversed(options):
         command = option(command)

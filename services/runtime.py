@@ -17,6 +17,7 @@ from typing import Any
 
 import click
 import zmq
+from prometheus_client import generate_latest
 
 from disastervc.common.cluster.config import ClusterConfig, check_endpoint
 from disastervc.common.config.loader import ConfigError, load_config_file
@@ -124,6 +125,17 @@ def start_process(service: str, log_file: Path | None, metrics_port: int | None,
                                        f"it") from None
         log.info("metrics on http://%s:%d/metrics", metrics_host, port)
     return log, metrics
+
+
+def write_final_metrics(metrics: MetricsRegistry, path: Path | None) -> None:
+    """The process's metrics as it ends, into ``path`` (``--final-metrics``): what the coordinator
+    reports as the run's counters once every process has stopped, instead of a scrape taken before."""
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    temporary = path.with_name(f".{path.name}.tmp")
+    temporary.write_bytes(generate_latest(metrics.registry))
+    os.replace(temporary, path)
 
 
 @contextlib.contextmanager

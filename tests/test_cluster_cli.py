@@ -72,6 +72,11 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
     summary = json.loads((tmp_path / "main" / "summary.json").read_text())
     assert summary["stopped_by"] == "budget" and summary["env_steps"] >= 2400
     assert set(SUMMARY_KEYS) <= set(summary)  # the schema dvc-train writes too
+    # the counters are those the processes ended with, the per-process ones and the totals alike
+    processes = summary["processes"]
+    assert processes["learner"]["updates"] == summary["updates"] > 0
+    assert sum(processes[name]["env_steps"] for name in ("actor0", "actor1")) == summary["env_steps"]
+    assert not list((tmp_path / "main" / "metrics").glob("*.final.prom"))
     assert summary["evaluation"]["episodes"] == 1 and summary["evaluation"]["zeta"] == summary["zeta"]
     assert event_files[0] == event_files[1] > 0  # the first run's events went with it
     # TensorBoard as from dvc-train: episodes, losses and the evaluation on the env-step axis

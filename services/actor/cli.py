@@ -11,7 +11,7 @@ import click
 from disastervc.common.sim.scene import SceneError
 from disastervc.services.actor.service import ActorService, NoWeightsError
 from disastervc.services.options import service_options, split_flags
-from disastervc.services.runtime import EXIT_NO_WEIGHTS, StopSignal, load_settings, start_process
+from disastervc.services.runtime import EXIT_NO_WEIGHTS, StopSignal, load_settings, start_process, write_final_metrics
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -34,8 +34,10 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
         service.run(StopSignal(announce="stopping this actor").install(), max_env_steps=max_env_steps)
     except NoWeightsError as exc:
         log.error("%s", exc)
+        write_final_metrics(metrics, flags.get("final_metrics"))
         metrics.stop()
         sys.exit(EXIT_NO_WEIGHTS)
+    write_final_metrics(metrics, flags.get("final_metrics"))
     metrics.stop()
     sys.exit(0)
 

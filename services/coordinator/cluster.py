@@ -38,6 +38,8 @@ from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdo
 log = logging.getLogger(__name__)
 STOP_ORDER = ("actor", "learner", "replay")
 TIMELINE_FILE = "timeline.jsonl"
+FINAL_METRICS_SUFFIX = ".final.prom"
+"""RUN_DIR/metrics/NAME.final.prom: a process's metrics as it ended, read into summary.json."""
 """RUN_DIR file of one line per scrape (see ``ClusterRun._write_timeline``)."""
 
 
@@ -143,21 +145,24 @@ class ClusterRun:
             return free_port(host) if self.cluster.base_metrics_port == 0 else \
                 self.cluster.base_metrics_port + len(specs)
 
+        def final(name: str) -> tuple[str, str]:
+            return ("--final-metrics", str(self.run_dir / "metrics" / f"{name}{FINAL_METRICS_SUFFIX}"))
+
         if not self.synchronous:
             p = port()
             specs.append(ProcessSpec("replay", "replay", (*base, "disastervc.services.replay", *common,
-                                     "--metrics-port", str(p), "--log-file", str(logs / "replay.log")),
-                                     logs / "replay.stdout", p, host))
+                                     "--metrics-port", str(p), "--log-file", str(logs / "replay.log"),
+                                     *final("replay")), logs / "replay.stdout", p, host))
         p = port()
         learner_extra = ("--synchronous",) if self.synchronous else ()
         specs.append(ProcessSpec("learner", "learner", (*base, "disastervc.services.learner", *common,
-                                 *learner_extra, "--metrics-port", str(p), "--log-file", str(logs / "learner.log")),
-                                 logs / "learner.stdout", p, host, restart_extra=("--resume",)))
+                                 *learner_extra, "--metrics-port", str(p), "--log-file", str(logs / "learner.log"),
+                                 *final("learner")), logs / "learner.stdout", p, host, restart_extra=("--resume",)))
         for index in range(0 if self.synchronous else self.train.actors):
             p = port()
             specs.append(ProcessSpec(f"actor{index}", "actor", (*base, "disastervc.services.actor", *common,
                                      "--actor-id", str(index), "--metrics-port", str(p),
-                                     "--log-file", str(logs / f"actor{index}.log")),
+                                     "--log-file", str(logs / f"actor{index}.log"), *final(f"actor{index}")),
                                      logs / f"actor{index}.stdout", p, host))
         return specs
 
@@ -258,7 +263,19 @@ class ClusterRun:
         timeline.write(json.dumps(line) + "\n")
         timeline.flush()
 
+    def _fold_final_metrics(self, supervisor: Supervisor) -> None:
+        """Each local process's metrics as it ended (its --final-metrics file) replace its last scrape,
+        so summary.json counts what the processes did until they stopped, not until a scrape before."""
+        for name in supervisor.processes:
+            path = self.run_dir / "metrics" / f"{name}{FINAL_METRICS_SUFFIX}"
+            if path.is_file():
+                text = path.read_text()
+                self.last_metrics_text[name] = text
+                self.view.update(name, parse_samples(text))
+                path.unlink()
+
     def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
+        self._fold_final_metrics(supervisor)
         view = self.view
         summary: dict[str, Any] = {
             "algo": self.train.algo, "scene": self.train.scene, "run_dir": str(self.run_dir),

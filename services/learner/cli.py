@@ -12,7 +12,7 @@ from disastervc.common.sim.scene import SceneError
 from disastervc.common.training.checkpoint import CheckpointError
 from disastervc.services.learner.service import LearnerService
 from disastervc.services.options import service_options, split_flags
-from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process
+from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process, write_final_metrics
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -40,6 +40,7 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     except (SceneError, CheckpointError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     service.run(StopSignal(announce="stopping the learner: a last checkpoint, then exit").install())
+    write_final_metrics(metrics, flags.get("final_metrics"))
     metrics.stop()
     sys.exit(0)
 
