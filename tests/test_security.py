@@ -9,6 +9,7 @@ import logging
 import os
 import select
 import socket
+import stat
 import subprocess
 import sys
 import threading
@@ -26,6 +27,7 @@ from wire_helpers import TINY_UNROLL_LENGTH, Sockets, trajectory_arrays
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.config.loader import ConfigError
 from disastervc.common.telemetry.metrics import MetricsRegistry
+from disastervc.common.training.config import TrainConfig
 from disastervc.common.wire.protocol import ProtocolError, Signer, decode, encode
 from disastervc.common.wire.schemas import batch_schema, weights_schema
 from disastervc.common.wire.security import (
@@ -35,13 +37,17 @@ from disastervc.common.wire.security import (
     endpoint_is_loopback,
     generate_keys,
     needs_curve,
+    read_signing_key,
     start_authenticator,
     stop_authenticator,
+    write_signing_key,
 )
 from disastervc.common.wire.sockets import SocketConfig, recv_message, send_message
+from disastervc.services.actor.service import ActorService
 from disastervc.services.coordinator.cli import main as cluster_main
-from disastervc.services.coordinator.cluster import free_port
+from disastervc.services.coordinator.cluster import free_port, with_weights_key
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
+from disastervc.services.learner.service import LearnerService
 from disastervc.services.replay.cli import main as replay_main
 from disastervc.services.replay.service import ReplayService
 
@@ -460,3 +466,82 @@ def test_the_allow_list_follows_its_folder_and_refuses_an_unsafe_one(keys_dir: P
     os.chmod(keys_dir / "authorized_clients", 0o777)
     with pytest.raises(CurveKeysError, match="writable by group or others.*chmod go-w"):
         CurveKeys.load(keys_dir, server=True)
+
+
+# -- signed weights: an actor loads only weights signed with the run's key ------------------------------
+def test_weights_signing_keys_are_private_files(tmp_path: Path) -> None:
+    path = write_signing_key(tmp_path / "run" / "weights.key")
+    assert stat.S_IMODE(path.stat().st_mode) == 0o600 and len(path.read_bytes()) == 32
+    key = path.read_bytes()
+    assert write_signing_key(path) == path and path.read_bytes() == key  # kept: a resumed run signs alike
+    assert read_signing_key(path).verify([b"x"], Signer(key).sign([b"x"]))
+    path.chmod(0o640)
+    with pytest.raises(CurveKeysError, match="accessible by group or others.*chmod 600"):
+        read_signing_key(path)
+    short = tmp_path / "short.key"
+    short.write_bytes(b"tiny")
+    short.chmod(0o600)
+    with pytest.raises(CurveKeysError, match="at least 16 bytes"):
+        read_signing_key(short)
+    with pytest.raises(CurveKeysError, match="missing weights signing key file"):
+        read_signing_key(tmp_path / "absent.key")
+
+
+def test_a_one_host_run_signs_its_weights_with_a_key_of_its_own(tmp_path: Path) -> None:
+    signed = with_weights_key(loopback_cluster(), tmp_path / "run")
+    assert signed.weights_key_file == str(tmp_path / "run" / "weights.key")
+    assert stat.S_IMODE(Path(signed.weights_key_file).stat().st_mode) == 0o600
+    configured = loopback_cluster(weights_key_file=str(tmp_path / "mine.key"))
+    assert with_weights_key(configured, tmp_path / "run") is configured
+
+
+def test_an_actor_with_a_signing_key_loads_only_weights_that_verify(tmp_path: Path, sockets: Sockets) -> None:
+    key_file = write_signing_key(tmp_path / "weights.key")
+    cluster = loopback_cluster(weights_key_file=str(key_file))
+    pub = sockets.make(zmq.PUB, SocketConfig(send_hwm=100), bind=cluster.weights)
+    metrics = MetricsRegistry("actor", process_metrics=False)
+    actor = ActorService(0, TrainConfig(scene="tiny"), cluster, metrics, n_envs=1)
+    good = {name: tensor.numpy().copy() for name, tensor in actor.policy.model.state_dict().items()}
+    forger = Signer(os.urandom(32))
+    try:
+        attempts = [("signature", encode("weights", good, {"version": 5}, 1, "learner/forged")),
+                    ("signature", encode("weights", good, {"version": 6}, 2, "learner/forged", signer=forger))]
+        for reason, frames in attempts:
+            for _ in range(100):  # bounded: the subscription may still be on its way (slow joiner)
+                send_message(pub, frames, zmq.NOBLOCK)
+                assert not actor._take_weights(timeout_ms=100)
+                if metrics.registry.get_sample_value("dvc_messages_rejected_total", {"reason": reason}):
+                    break
+        assert metrics.registry.get_sample_value("dvc_messages_rejected_total", {"reason": "signature"}) >= 2
+        assert actor.policy.version == 0
+        signed = encode("weights", good, {"version": 7}, 3, "learner/real", signer=read_signing_key(key_file))
+        for _ in range(100):
+            send_message(pub, signed, zmq.NOBLOCK)
+            if actor._take_weights(timeout_ms=100):
+                break
+        assert actor.policy.version == 7
+    finally:
+        actor.sub.close(linger=0)
+        actor.push.close(linger=0)
+
+
+def test_a_learner_with_a_signing_key_signs_every_weights_message(tmp_path: Path, sockets: Sockets) -> None:
+    key_file = write_signing_key(tmp_path / "weights.key")
+    cluster = loopback_cluster(weights_key_file=str(key_file))
+    learner = LearnerService(TrainConfig(scene="tiny", run_dir=str(tmp_path / "run")), cluster,
+                             MetricsRegistry("learner", process_metrics=False))
+    sub = sockets.make(zmq.SUB, connect=cluster.weights)
+    try:
+        frames = None
+        for _ in range(100):  # bounded: until the subscription has reached the publisher
+            learner._publish(*learner.latest)
+            frames = recv_message(sub, 100)
+            if frames is not None:
+                break
+        assert frames is not None
+        assert decode(frames, weights_schema(), signer=read_signing_key(key_file)).meta["version"] == 1
+        with pytest.raises(ProtocolError) as caught:
+            decode(frames, weights_schema(), signer=Signer(os.urandom(32)))
+        assert caught.value.reason == "signature"
+    finally:
+        learner.pub.close(linger=0)

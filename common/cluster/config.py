@@ -59,6 +59,9 @@ class ClusterConfig:
     ``insecure_allow_plaintext``)."""
     keys_dir: str | None = None
     """Folder made by ``dvc-cluster keys DIR``; required whenever CURVE is on."""
+    weights_key_file: str | None = None
+    """A key file (mode 0600) the learner signs its weights with and actors check them by (HMAC-SHA256);
+    None: unsigned. ``dvc-cluster up`` on one host makes one per run, RUN_DIR/weights.key."""
     insecure_allow_plaintext: bool = False
     """Accept curve = "off" with endpoints off loopback: anyone on the path may read and inject messages."""
     sockets: SocketConfig = field(default_factory=SocketConfig)
@@ -114,6 +117,9 @@ class ClusterConfig:
     def __post_init__(self) -> None:
         for name in ("trajectories", "batches", "weights"):
             check_endpoint(f"cluster.{name}", getattr(self, name))
+        if self.weights_key_file is not None and (not isinstance(self.weights_key_file, str)
+                                                  or not self.weights_key_file.strip()):
+            raise ValueError(f"cluster.weights_key_file must be a file path or unset, got {self.weights_key_file!r}")
         check_curve_settings(self)
         check_hosts(self)  # hosts, ports, and CURVE on the endpoints a multi-host run really binds
         for name in ("republish_interval_s", "weights_wait_s", "restart_backoff_s", "stop_timeout_s",

@@ -23,6 +23,12 @@ batches (the learner's). A key's role is its allow-list file name up to the firs
 and ``actor-east.key`` are actors). The allow-list is read again whenever the folder changes, so
 deleting a key refuses its next connection (connections already made stay until they drop).
 
+Weights are signed (HMAC-SHA256, :class:`~disastervc.common.wire.protocol.Signer`) when
+``[cluster] weights_key_file`` names a key file (mode 0600): the learner signs every weights message and
+an actor loads only those that verify, so a process that cannot read the file (another user's, on a
+shared host) cannot have its weights loaded, even on loopback without CURVE. ``dvc-cluster up`` makes
+one per run (``RUN_DIR/weights.key``) unless the config names one.
+
 When CURVE is used (``[cluster] curve``): "on" always; "auto" (the default) whenever any of the
 three endpoints is not loopback (127.0.0.0/8, ::1, localhost, ipc://, inproc://); "off" never, which
 with a non-loopback endpoint is a config error unless ``insecure_allow_plaintext = true``.
@@ -34,6 +40,7 @@ import ipaddress
 import logging
 import os
 import re
+import secrets
 import shutil
 import stat
 import tempfile
@@ -46,6 +53,8 @@ from typing import Protocol
 import zmq
 import zmq.auth
 from zmq.auth.thread import ThreadAuthenticator
+
+from disastervc.common.wire.protocol import Signer
 
 log = logging.getLogger(__name__)
 
@@ -435,8 +444,48 @@ def load_service_keys(cluster: _CurveSettings, *, server: bool = False, client: 
     return CurveKeys.load(cluster.keys_dir, server=server, client=client)
 
 
+SIGNING_KEY_BYTES = 32
+
+
+def write_signing_key(path: str | Path) -> Path:
+    """A new random weights-signing key at ``path``, created with mode 0600 (never readable by others, not
+    even for an instant); an existing file is kept (a resumed run signs with the same key)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        descriptor = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:
+        return path
+    with os.fdopen(descriptor, "wb") as out:
+        out.write(secrets.token_bytes(SIGNING_KEY_BYTES))
+    return path
+
+
+def read_signing_key(path: str | Path) -> Signer:
+    """The Signer of the key file ``path``; CurveKeysError naming the file if it is missing, readable by
+    group or others, or shorter than 16 bytes."""
+    path = Path(path)
+    if not path.is_file():
+        raise CurveKeysError(f"missing weights signing key file {path} (cluster.weights_key_file)")
+    mode = stat.S_IMODE(path.stat().st_mode)
+    if mode & 0o077:
+        raise CurveKeysError(f"weights signing key file {path} is accessible by group or others (mode {mode:04o}); "
+                             f"it must be 0600: chmod 600 {path}")
+    try:
+        return Signer(path.read_bytes())
+    except ValueError as exc:
+        raise CurveKeysError(f"weights signing key file {path}: {exc}") from None
+
+
+def load_weights_signer(cluster: object) -> Signer | None:
+    """The Signer of ``cluster.weights_key_file``, or None where weights go unsigned."""
+    path = getattr(cluster, "weights_key_file", None)
+    return None if path is None else read_signing_key(path)
+
+
 __all__ = [
     "AUTHORIZED_DIR_NAME", "CLIENT_KEY_NAMES", "CURVE_MODES", "SERVER_KEY_NAME", "CurveKeys", "CurveKeysError",
     "apply_client", "apply_server", "check_curve_settings", "endpoint_is_loopback", "exposed_endpoints",
-    "generate_keys", "load_service_keys", "needs_curve", "start_authenticator", "stop_authenticator",
+    "generate_keys", "load_service_keys", "load_weights_signer", "needs_curve", "read_signing_key",
+    "start_authenticator", "stop_authenticator", "write_signing_key",
 ]

@@ -27,7 +27,7 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import DecodeLimits, weights_schema
-from disastervc.common.wire.security import load_service_keys
+from disastervc.common.wire.security import load_service_keys, load_weights_signer
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
@@ -67,6 +67,7 @@ class ActorService:
         self.weights_sender = ""
         header_bytes = DecodeLimits().max_header_bytes
         self.schema = weights_schema(DecodeLimits(max_message_bytes=2 * (tensor_bytes + header_bytes)))
+        self.signer = load_weights_signer(cluster)  # set: only weights that verify are loaded
         self.rejections = RateLimitedLogger(log, interval_s=10.0)
         self._metrics(metrics)
 
@@ -97,7 +98,7 @@ class ActorService:
         frames = recv_message(self.sub, timeout_ms, copy=False)
         while frames is not None:
             try:
-                message = decode(frames, self.schema)
+                message = decode(frames, self.schema, signer=self.signer)
                 # a restarted learner (new sender id) may count versions from a lower number again
                 if message.sender != self.weights_sender:
                     newest, self.weights_sender, self.newest_seen = message, message.sender, 0

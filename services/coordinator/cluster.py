@@ -30,6 +30,7 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.summary import evaluation_record
+from disastervc.common.wire.security import write_signing_key
 from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
@@ -93,6 +94,15 @@ def loadable_config(train: TrainConfig, cluster: ClusterConfig) -> dict[str, Any
     return {"train": {k: v for k, v in values.items() if k not in ("algo_overrides", "sim_params")},
             "algo": train.algo_overrides, "sim": {**train.sim_params, "service_radius_m": radius_m},
             "cluster": cluster.to_dict()}
+
+
+def with_weights_key(cluster: ClusterConfig, run_dir: Path) -> ClusterConfig:
+    """``cluster`` signing its weights: with the configured key, or on one host with RUN_DIR/weights.key
+    (made 0600 if missing), so no process that cannot read the run's files has its weights loaded. Hosts
+    reached over SSH sign only with a configured key (the file must be at its path on every host)."""
+    if cluster.weights_key_file is not None or cluster.hosts:
+        return cluster
+    return replace(cluster, weights_key_file=str(write_signing_key(run_dir / "weights.key")))
 
 
 STALLED = "stalled"
@@ -193,6 +203,7 @@ class ClusterRun:
             for entry in hosts_summary(self.cluster.hosts):
                 log.info("host %s (%s): services %s, %d actors", entry["address"], entry["ssh"] or "this host",
                          entry["services"], entry["actors"])
+        self.cluster = with_weights_key(self.cluster, self.run_dir)
         specs = self.plan()
         coordinator_port = self.metrics.serve(self.metrics_port or 0, host=self.cluster.metrics_host)
         self.write_run_files(specs, coordinator_port)

@@ -41,7 +41,12 @@ from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
 from disastervc.common.wire.bounds import bounds_for_run, with_frame_cap
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_repeat_schema, batch_schema
-from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
+from disastervc.common.wire.security import (
+    load_service_keys,
+    load_weights_signer,
+    start_authenticator,
+    stop_authenticator,
+)
 from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
@@ -111,6 +116,7 @@ class LearnerService:
         self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights, security=self.keys,
                                role="weights")
         self.dealer: zmq.Socket | None = None
+        self.signer = load_weights_signer(cluster)  # None: weights go unsigned
         self.sender = sender_id("learner")
         self.seq = 0
         self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
@@ -164,7 +170,7 @@ class LearnerService:
     # -- weights ------------------------------------------------------------------------------------
     def _publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
         meta = {"version": version, "updates": self.learner.updates, "published_at": time.time()}
-        frames = encode("weights", weights, meta, self._next_seq(), self.sender)
+        frames = encode("weights", weights, meta, self._next_seq(), self.sender, signer=self.signer)
         send_message(self.pub, frames, zmq.NOBLOCK)
         self.republish.mark()
         self.m_version.set(version)
