@@ -278,7 +278,7 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     for claim in CLAIMS_IN_REPORT[experiment]:
         rows = [line for line in claims if claim in line]
         assert len(rows) == 2, claim  # sampled and greedy
-        assert all(re.search(r"\| \*\*(holds|does not hold|not resolved)\*\* \|", line) for line in rows), rows
+        assert all(re.search(r"\| \*\*(holds|does not hold|not resolved)\*\* +\|", line) for line in rows), rows
         if claim in NOT_RUN_AT_SMOKE:
             assert all("**not resolved**" in line and "not run at" in line for line in rows), rows
     assert len(data["claims"]) == 2 * len(CLAIMS_IN_REPORT[experiment])
@@ -290,15 +290,16 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
             cells = [format_interval(row.interval("sampled", m), m) for m in METRICS]
             assert re.search(".*".join(re.escape(c) for c in cells), line), line
         assert "### Ranking (only where intervals separate)" in report and "- rank 1: **" in report
-    plots = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", report)
-    # the whole report is a function of results.json: nothing in it comes from elsewhere
+    pictures = re.findall(r"!\[[^\]]*\]\(([^)]+\.png)\)", report)
+    plots = [p for p in pictures if not p.startswith("trajectory-")]  # those are listed from results.json
+    # the whole report is a function of results.json (and the list of plots): nothing comes from elsewhere
     assert render_report(loaded, [out / p for p in plots], out) == report
     assert any(p.startswith("metrics") for p in plots) and any(p.startswith("curves") for p in plots)
     if experiment == "heads-bk":
         assert {"heatmap-sampled.png", "heatmap-greedy.png"} <= set(plots)
     if experiment == "main":  # Figure 3: the best learned row's episode 0 beside SP's
         drawn = {picture["algo"]: picture for picture in data["trajectories"]}
-        assert "sp-ga" in drawn and len(drawn) == 2 and all(f"trajectory-{algo}.png" in plots for algo in drawn)
+        assert "sp-ga" in drawn and len(drawn) == 2 and all(f"trajectory-{algo}.png" in pictures for algo in drawn)
         best = max((row for row in loaded.rows if row.learned), key=lambda r: r.interval("sampled", "xi").mean)
         assert best.spec.algo in drawn
     else:
@@ -313,7 +314,7 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     assert again.exit_code == 0, again.output
     assert (out / "report.md").read_text() == report
     assert json.loads((out / "results.json").read_text()) == data
-    for plot in plots:
+    for plot in pictures:
         path = out / plot
         width, height = _png_size(path)
         assert width >= 800 and height >= 400 and path.stat().st_size > 20_000, plot

@@ -16,7 +16,7 @@ qualitative); a quoted value only at the paper's P, U, snr0 and T = 400.
 from __future__ import annotations
 
 from collections.abc import Callable, Iterable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from disastervc.common.evaluation.report import format_number
@@ -110,8 +110,7 @@ def _beats_all_baselines(result: ExperimentResult, mode: str) -> ClaimCheck:
                 tally.compare(what, ours.interval(mode, "xi"), other.interval(mode, "xi"), "xi")
     if not ours_rows:
         tally.missing.append(OURS)
-    verdict, why = tally.verdict()
-    return ClaimCheck(claim, mode, verdict, why + _task_caveat(result))
+    return ClaimCheck(claim, mode, *tally.verdict())
 
 
 def _task_caveat(result: ExperimentResult) -> str:
@@ -144,8 +143,7 @@ def _ordering_at(result: ExperimentResult, mode: str, claim: str, metric: str, s
         tally.compare(name, ours.interval(mode, metric), other.interval(mode, metric), metric)
         numbers.append(f"{name} {format_interval(other.interval(mode, metric), metric)}")
     verdict, why = tally.verdict()
-    return ClaimCheck(claim, mode, verdict, f"{why}. Ours at {where}: {'; '.join(numbers)}; paper: {quoted}"
-                      + _task_caveat(result))
+    return ClaimCheck(claim, mode, verdict, f"{why}. Ours at {where}: {'; '.join(numbers)}; paper: {quoted}")
 
 
 def _values_at(result: ExperimentResult, mode: str, claim: str, setting: dict[str, float],
@@ -291,5 +289,8 @@ def _flatten(checks: Iterable[ClaimCheck | list[ClaimCheck]]) -> list[ClaimCheck
 
 
 def check_claims(result: ExperimentResult) -> list[ClaimCheck]:
-    """Every claim of ``result.experiment`` in every evaluation mode, claim by claim."""
-    return _flatten(check(result, mode) for check in CLAIMS[result.experiment] for mode in result.modes)
+    """Every claim of ``result.experiment`` in every evaluation mode, claim by claim; where the task was not
+    the paper's (its T, its city), each reason says so."""
+    caveat = _task_caveat(result)
+    checks = _flatten(check(result, mode) for check in CLAIMS[result.experiment] for mode in result.modes)
+    return [replace(check, why=check.why + caveat) for check in checks]

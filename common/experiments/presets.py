@@ -1,14 +1,14 @@
 """How big each experiment of section 6 is: one frozen :class:`Preset` per scale.
 
-* ``smoke`` — every experiment finishes in well under a minute on a 2-core CPU (CI runs them all).
-  Tiny scenes, 20-slot episodes, a few hundred env steps, narrow networks. The numbers only show
-  that the pipeline works; nothing has learned anything.
+* ``smoke`` — every experiment finishes in a minute or a few on a 2-core CPU (CI runs them all).
+  Tiny scenes, 20-slot episodes, a few hundred env steps, narrow networks, two seeds. The numbers
+  only show that the pipeline works; nothing has learned anything.
 * ``cpu`` — fits a 2-core machine: each experiment at most ~2 hours (an estimate from measured
   per-step costs, see :data:`CPU_EXPERIMENTS` and :mod:`~disastervc.common.experiments.budget`), with 3
   training seeds for the main comparison and the ablation and 50 evaluation episodes per mode (the uvs
   sweep: 10), grids reduced where the budget forces it (each report says which and why).
 * ``paper`` — the paper's scale (section 6: P/U/snr0 grids, T = 400, 50 evaluation episodes, the
-  full 5 x 4 grid of Table 2, 16 actors). Meant for a machine with a GPU and many cores.
+  full 5 x 4 grid of Table 2, 16 actors, 3 seeds). Meant for a machine with a GPU and many cores.
 """
 
 from __future__ import annotations
