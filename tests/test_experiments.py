@@ -24,6 +24,7 @@ from disastervc.common.experiments.plans import (
 )
 from disastervc.common.experiments.presets import (
     ALL_ALGORITHMS,
+    CPU,
     EXPERIMENTS,
     PAPER,
     PRESETS,
@@ -184,6 +185,21 @@ def test_cli_usage_errors_are_clean(args, message, tmp_path, monkeypatch):
     assert result.exit_code == 2, result.output
     assert message in result.output and "Traceback" not in result.output
     assert not (tmp_path / "out" / "report.md").exists()
+
+
+@pytest.mark.parametrize("experiment", EXPERIMENTS)
+def test_cli_dry_run_lists_the_cpu_presets_runs_and_budget(experiment, tmp_path):
+    out = tmp_path / "never-made"
+    result = CliRunner().invoke(main, [experiment, "--preset", "cpu", "--out", str(out), "--dry-run"])
+    assert result.exit_code == 0, result.output
+    lines = result.output.splitlines()
+    preset = CPU.for_experiment(experiment)
+    runs = expand_seeds(PLANS[experiment](preset, tmp_path / "plan"), preset.seeds)
+    listed = [re.sub(r"^\[\d+/\d+\] (train \+ evaluate|evaluate) ", "", line).split(": ~")[0] for line in lines[:-2]]
+    assert listed == [spec.describe() for spec in runs]
+    assert lines[-2].startswith(f"budget: {sum(s.learned for s in runs)} training run(s) of {preset.env_steps:,}")
+    assert "h in all" in lines[-2] and lines[-1] == f"why: {preset.budget_note}"
+    assert not out.exists()  # nothing trained, nothing written
 
 
 def test_cli_unwritable_out_is_a_clean_error(tmp_path):

@@ -190,7 +190,7 @@ beside "not run at this preset" and every claim is "not resolved"."""
 CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
     ("main", (("env_steps", 80_000), ("seeds", 3), ("budget_note",
         "3 seeds of the four learned rows and 50 episodes per mode (issue 13's protocol) leave about 80k env "
-        "steps per run inside 2 hours; evaluation is about half of it (16 evaluations of 50 episodes)."))),
+        "steps per run inside 2 hours; evaluation is about half of it (26 evaluations of 50 episodes)."))),
     ("ablation", (("env_steps", 70_000), ("seeds", 3), ("budget_note",
         "3 seeds of the four variants at 50 episodes per mode; the full model's pixel control is the dearest "
         "step (1/100 s), so 70k env steps per run."))),

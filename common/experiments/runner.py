@@ -196,6 +196,25 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
     return [result for result in results if result is not None]
 
 
+def describe_plan(experiment: str, preset: Preset, seed: int = 0) -> list[str]:
+    """What ``run_experiment`` would run, one line per run with its estimated cost, then the budget
+    statement; trains nothing (the sweeps' generated scenes go to a temporary folder)."""
+    import tempfile
+
+    from disastervc.common.experiments.budget import estimate
+
+    preset = preset.for_experiment(experiment)
+    with tempfile.TemporaryDirectory(prefix="dvc-plan-") as folder:
+        plan = PLANS[experiment](preset, Path(folder))
+    specs = expand_seeds(plan, preset.seeds, first_seed=seed)
+    lines = [f"[{index + 1}/{len(specs)}] {'train + evaluate' if spec.learned else 'evaluate'} {spec.describe()}: "
+             f"~{_clock(run_cost_s(spec, preset))}" for index, spec in enumerate(specs)]
+    lines.append(f"budget: {estimate(plan, preset).statement(preset)}")
+    if preset.budget_note:
+        lines.append(f"why: {preset.budget_note}")
+    return lines
+
+
 def write_results(result: ExperimentResult, out: Path) -> None:
     """``out/results.json`` (with every row's intervals and the claims' verdicts), the plots, the report."""
     from disastervc.common.experiments.claims import check_claims
@@ -245,6 +264,6 @@ def rewrite_report(out: Path, experiment: str) -> ExperimentResult:
     return result
 
 
-__all__ = ["CURVE_METRICS", "Evaluation", "ExperimentResult", "ResultsSchemaError", "RunResult", "estimated_cost_s",
-           "execute_plan", "execute_run", "load_results", "machine_info", "preset_from_dict", "read_curves",
-           "rewrite_report", "run_experiment", "write_results"]
+__all__ = ["CURVE_METRICS", "Evaluation", "ExperimentResult", "ResultsSchemaError", "RunResult", "describe_plan",
+           "estimated_cost_s", "execute_plan", "execute_run", "load_results", "machine_info", "preset_from_dict",
+           "read_curves", "rewrite_report", "run_experiment", "write_results"]

@@ -5,6 +5,7 @@ Examples::
     dvc-experiment main --preset smoke                 # all six algorithms, a minute on a laptop
     dvc-experiment ablation --preset cpu --out results/ablation
     dvc-experiment pois --preset paper --device cuda --jobs 4
+    dvc-experiment uvs --preset cpu --dry-run           # the runs and their estimated cost, nothing trained
 
 Writes OUT/report.md (our numbers beside the paper's), OUT/results.json (every number), PNG plots,
 and each training run under OUT/runs/.
@@ -22,7 +23,7 @@ import click
 import torch
 
 from disastervc.common.experiments.presets import EXPERIMENTS, PRESETS, Preset, get_preset
-from disastervc.common.experiments.runner import rewrite_report, run_experiment
+from disastervc.common.experiments.runner import describe_plan, rewrite_report, run_experiment
 from disastervc.services.options import version_option
 
 
@@ -91,13 +92,24 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
               help="Override the preset's training seeds per learned row (planners are evaluated once).")
 @click.option("--train-progress/--no-train-progress", default=None,
               help="Draw each trainer's own progress bar (default: the preset's choice).")
+@click.option("--dry-run", is_flag=True,
+              help="Train nothing: list the runs the experiment would make at this preset, each with its estimated "
+                   "cost, and the budget statement.")
 @click.option("--report-only", is_flag=True,
               help="Train nothing: render report.md and the plots again from OUT/results.json.")
 def main(experiment: str, preset_name: str, out: Path | None, device: str, seed: int, jobs: int,
          env_steps: int | None, eval_episodes: int | None, seeds: int | None, train_progress: bool | None,
-         report_only: bool) -> None:
+         dry_run: bool, report_only: bool) -> None:
     """Run EXPERIMENT (main, ablation, heads-bk, pois, uvs or snr) and write its report."""
     device = _check_device(device)
+    if dry_run:
+        try:
+            lines = describe_plan(experiment, _resolve_preset(preset_name, experiment, env_steps, eval_episodes,
+                                                              seeds), seed)
+        except ValueError as exc:
+            raise click.UsageError(str(exc)) from None
+        click.echo("\n".join(lines))
+        return
     out = _check_writable(out if out is not None else Path("experiments") / f"{experiment}-{preset_name}")
     if report_only:
         try:
