@@ -281,3 +281,22 @@ def test_old_results_are_refused_with_what_to_do(folder, tmp_path):
     result = CliRunner().invoke(main, [experiment, "--report-only", "--out", str(out)])
     assert result.exit_code == 2 and "schema 1" in result.output and "Traceback" not in result.output
     assert not (out / "report.md").exists()
+
+
+def test_a_failing_trajectory_picture_loses_no_results(tmp_path, monkeypatch):
+    from disastervc.common.experiments import runner
+
+    made_up = _main({"DRL-DisasterVC(3D)": 1.5, "IMPALA": 0.4, "IMPACT": 0.6, "CA2C": 0.3, "SP": 1.0, "Random": 0.1})
+    monkeypatch.setattr(runner, "execute_plan", lambda *args, **kwargs: made_up.runs)
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("no display")
+
+    monkeypatch.setattr(runner, "draw_trajectories", broken)
+    lines: list[str] = []
+    result = runner.run_experiment("main", SMOKE, tmp_path, log=lines.append)
+    assert result.trajectories == [] and any("trajectory pictures not drawn (RuntimeError: no display)" in line
+                                             for line in lines)
+    assert load_results(tmp_path / "results.json").rows[0].interval("sampled", "xi") == \
+        made_up.rows[0].interval("sampled", "xi")
+    assert "## The paper's claims, one by one" in (tmp_path / "report.md").read_text()

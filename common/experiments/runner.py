@@ -245,8 +245,15 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     result = ExperimentResult(experiment=experiment, preset=preset, command=command, machine=machine_info(device),
                               started_utc=started_utc, wall_s=time.perf_counter() - started, runs=runs,
                               eval_seed=seed)
-    result.trajectories = draw_trajectories(result, out, device)
-    write_results(result, out)
+    write_results(result, out)  # first, so that nothing a picture could break is lost
+    try:
+        result.trajectories = draw_trajectories(result, out, device)
+    except Exception as exc:  # noqa: BLE001 - the pictures are an extra; the results are already written
+        (log or (lambda line: print(line, file=sys.stderr, flush=True)))(
+            f"trajectory pictures not drawn ({type(exc).__name__}: {exc}); results.json and report.md are written")
+        return result
+    if result.trajectories:
+        write_results(result, out)
     return result
 
 
