@@ -84,8 +84,8 @@ def test_truncated_episodes_bootstrap_from_their_final_state():
     seen = []  # (env rewards, truncated rows, final observations, actions) per step
     step = envs.step
 
-    def recording_step(actions):
-        obs, rewards, terminated, truncated, info = step(actions)
+    def recording_step(actions, distances=False):
+        obs, rewards, terminated, truncated, info = step(actions, distances=distances)
         seen.append((rewards.copy(), info.truncated_rows.copy(), info.truncated_obs, actions.copy()))
         return obs, rewards, terminated, truncated, info
 
@@ -104,3 +104,46 @@ def test_truncated_episodes_bootstrap_from_their_final_state():
     for _, _, _, actions in seen[:4]:
         last, *_ = single.step(actions[1])
     np.testing.assert_array_equal(seen[3][2][1], last)
+
+
+def test_shaping_adds_gamma_phi_next_minus_phi_with_phi_zero_at_a_termination():
+    import numpy as np
+
+    from disastervc.common.algos.config import make_algo_config
+    from disastervc.common.algos.policy import ActorPolicy
+    from disastervc.common.sim import physics
+    from disastervc.common.sim.batched import BatchedDisasterSim
+    from disastervc.common.training.rollout import RolloutWorker
+
+    # 2 envs, T = 3, and so little energy that env 1's UVs are depleted (terminated) on some slot
+    envs = BatchedDisasterSim("tiny", n_envs=2, T=3, e0_kj=2.0)
+    config = make_algo_config("drl-disastervc", **SMALL_MODEL, shaping_weight=2.0)
+    policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, config)
+    start = envs.data_distance_m()
+    seen = []
+    step = envs.step
+
+    def recording_step(actions, distances=False):
+        out = step(actions, distances=distances)
+        seen.append((out[1].copy(), out[2].copy(), out[3].copy(), out[4].final_data_distance_m.copy(),
+                     envs.data_distance_m().copy()))
+        return out
+
+    envs.step = recording_step  # type: ignore[method-assign]
+    batch, _, _ = RolloutWorker(envs, policy, unroll_length=5, seed=0).collect()
+
+    def phi(distance):
+        return -2.0 * distance.mean(axis=1) / envs.params.l_max_m
+
+    before = phi(start)
+    for t, (rewards, terminated, truncated, final, now) in enumerate(seen):
+        shaped = config.gamma * np.where(terminated, 0.0, phi(final)) - before
+        np.testing.assert_allclose(batch.rewards[t], rewards + shaped, rtol=1e-5, atol=1e-6)
+        before = np.where(terminated | truncated, phi(now), phi(final))
+    assert any(terminated.any() for _, terminated, *_ in seen)
+    assert np.abs(batch.rewards - np.stack([r for r, *_ in seen])).max() > 1e-3  # shaping did something
+    # the distance itself, by hand: one UV 30 m above a PoI, the other 40 m beside it; none holding: 0
+    uv = np.array([[[0.0, 0.0, 30.0], [40.0, 0.0, 0.0]]])
+    poi_axes = np.array([[0.0, 500.0], [0.0, 0.0], [0.0, 0.0]])
+    np.testing.assert_allclose(physics.nearest_data_distance_m(uv, poi_axes, np.array([[True, True]])), [[30, 40]])
+    assert physics.nearest_data_distance_m(uv, poi_axes, np.array([[False, False]])).tolist() == [[0.0, 0.0]]

@@ -70,6 +70,11 @@ class AlgoConfig:
     """Beyond the paper: divide the policy term's advantages by their standard deviation over the batch
     (after subtracting their mean), as PPO implementations do, so the policy's step size does not
     follow the scale of the returns. Off by default (the paper's eq 12 uses eq 11's advantages)."""
+    shaping_weight: float = 0.0
+    """Beyond the paper: potential-based shaping (Ng et al. 1999), F = gamma Phi(s') - Phi(s) added by the
+    actor to every reward it sends, with Phi(s) = -shaping_weight * (mean over UVs of the distance to the
+    nearest PoI still holding data) / l_max_m and Phi = 0 at a termination: it leads UVs towards data
+    without changing which policy is optimal. 0 (default) turns it off; eq 9 stays the env's reward."""
     value_loss_weight: float = 0.5
     """Weight of eq 13 in the total loss. Ours (IMPALA's 0.5)."""
     entropy_weight: float = 0.01
@@ -157,7 +162,7 @@ class AlgoConfig:
         if self.epsilon >= 1.0:
             raise ValueError(f"epsilon must be < 1 so that 1 - epsilon > 0, got {self.epsilon}")
         weights = {"value_loss_weight": self.value_loss_weight, "entropy_weight": self.entropy_weight,
-                   "pc_loss_weight": self.pc_loss_weight}
+                   "pc_loss_weight": self.pc_loss_weight, "shaping_weight": self.shaping_weight}
         for key, value in weights.items():
             if not (value >= 0 and math.isfinite(value)):
                 raise ValueError(f"{key} must be a finite number >= 0, got {value}")

@@ -65,6 +65,9 @@ class BatchStepInfo:
     """Episodes that ended in this step, in env order."""
     truncated_rows: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     """(K,) rows whose episode was truncated (T slots) in this step."""
+    final_data_distance_m: np.ndarray | None = None
+    """(N, U) each UV's distance to the nearest PoI still holding data after the slot, before any reset
+    (so for the envs that ended, in their final state); only from ``step(..., distances=True)``."""
     truncated_obs: np.ndarray | None = None
     """(K, 2, Z, X, Y) float32: those rows' final observations, from before their reset (a learner
     bootstraps from them: truncation is not part of the state). None when K = 0."""
@@ -126,17 +129,19 @@ class BatchedDisasterSim:
         self._episode_length[:] = 0
         return self._observe()
 
-    def step(self, actions: np.ndarray
+    def step(self, actions: np.ndarray, distances: bool = False
              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, BatchStepInfo]:
-        """One slot in every env, then autoreset of the envs whose episode ended (module docstring)."""
+        """One slot in every env, then autoreset of the envs whose episode ended (module docstring).
+        ``distances``: also fill ``info.final_data_distance_m`` (a learner's shaping asks for it)."""
         triples = self._check_actions(actions)
         slot = self._core.step(triples)
+        final_distance = self._core.data_distance_m() if distances else None
         self._episode_return += slot.reward
         self._episode_length += 1
         done = slot.terminated | slot.truncated
         finished: list[FinishedEpisode] = []
         info = BatchStepInfo(reward_efficiency=slot.reward_efficiency, reward_penalty=slot.reward_penalty,
-                             slot=self._core.slot, finished=finished)
+                             slot=self._core.slot, finished=finished, final_data_distance_m=final_distance)
         if slot.truncated.any():
             info.truncated_rows, info.truncated_obs = self._final_observations(slot.truncated)
         if done.any():
@@ -151,6 +156,10 @@ class BatchedDisasterSim:
         """(N, U*3) uniformly random actions from ``np_random``."""
         return self.np_random.integers(0, np.tile(self._action_high, self.n_uvs),
                                        size=(self.n_envs, 3 * self.n_uvs))
+
+    def data_distance_m(self) -> np.ndarray:
+        """(N, U) each UV's distance to the nearest PoI still holding data, in the current states."""
+        return self._core.data_distance_m()
 
     def metrics(self) -> EpisodeMetrics:
         """Running metrics (eqs 4-7) of the N current episodes."""

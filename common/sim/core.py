@@ -165,6 +165,10 @@ class SimCore:
         return EpisodeMetrics(zeta=zeta, sigma=sigma, kappa=kappa, xi=xi, energy_kj=energy,
                               collected_mbit=collected, dropped_mbit=dropped)
 
+    def data_distance_m(self) -> np.ndarray:
+        """(N, U) distance from each UV to the nearest PoI still holding data (0 once none does)."""
+        return physics.nearest_data_distance_m(self.uv_position_m, self._poi_axes_m, self.poi_remaining_mbit > 0.0)
+
     def write_observation(self, out: np.ndarray) -> None:
         self.observation.write(out, self.uv_position_m, self.uv_energy_kj / self.params.e0_kj,
                                self.poi_remaining_mbit)

@@ -179,6 +179,14 @@ def in_service_range(squared_m2: np.ndarray, params: SimParams) -> np.ndarray:
     return squared_m2 <= radius_m * radius_m
 
 
+def nearest_data_distance_m(uv_position_m: np.ndarray, poi_axes_m: np.ndarray, holding: np.ndarray) -> np.ndarray:
+    """(N, U) 3D distance from each UV (N, U, 3) to the nearest PoI (axes (3, P)) where ``holding``
+    (N, P); 0 in an env where no PoI holds data. (For potential-based shaping; not part of eq 9.)"""
+    squared = np.where(holding[:, None, :], squared_distance_m2(uv_position_m, poi_axes_m), np.inf)
+    nearest = squared.min(axis=-1, initial=np.inf)
+    return np.sqrt(np.where(np.isfinite(nearest), nearest, 0.0))
+
+
 def nearest_holding(squared_m2: np.ndarray, holding: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """The ``k`` nearest PoIs (by ``squared_m2`` (..., P)) among those where ``holding`` (..., P).
 

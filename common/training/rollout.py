@@ -11,7 +11,7 @@ import torch
 
 from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.policy import ActorPolicy
-from disastervc.common.sim.batched import BatchedDisasterSim, FinishedEpisode
+from disastervc.common.sim.batched import BatchedDisasterSim, BatchStepInfo, FinishedEpisode
 
 
 @dataclass
@@ -41,6 +41,8 @@ class RolloutWorker:
         self._rewards = np.zeros((unroll_length, n), dtype=np.float32)
         self._logp = np.zeros((unroll_length, n), dtype=np.float32)
         self._dones = np.zeros((unroll_length, n), dtype=bool)
+        self._shaping = float(policy.config.shaping_weight)
+        self._potential = self._phi(envs.data_distance_m()) if self._shaping else None  # Phi of self._obs
 
     def collect(self) -> tuple[TrajectoryBatch, list[FinishedEpisode], RolloutTiming]:
         """One unroll; returns fresh arrays (the batch may be sent or stored while the next is made).
@@ -51,6 +53,8 @@ class RolloutWorker:
         return there as at a termination, so it bootstraps from the state the episode really ended in,
         not from the next episode's first state and not from zero (the observation does not show the
         slot, so the end of the T slots is not part of the state). At a termination nothing is added.
+        With ``shaping_weight`` > 0 every reward also carries the shaping term F = gamma Phi(s') - Phi(s)
+        (see AlgoConfig.shaping_weight).
 
         The observations go straight into a new array that the batch then owns: cheaper than filling
         one buffer and copying it out (32 MB on city-earthquake), the largest cost of an actor outside
@@ -64,7 +68,7 @@ class RolloutWorker:
             started = time.perf_counter()
             actions, logp = self.policy.act(obs_buffer[t], self.generator)
             stepped = time.perf_counter()
-            obs, rewards, terminated, truncated, info = self.envs.step(actions)
+            obs, rewards, terminated, truncated, info = self.envs.step(actions, distances=bool(self._shaping))
             timing.policy_s += stepped - started
             timing.env_s += time.perf_counter() - stepped
             obs_buffer[t + 1] = obs
@@ -77,6 +81,8 @@ class RolloutWorker:
                 timing.policy_s += time.perf_counter() - started
             self._logp[t] = logp
             self._dones[t] = terminated | truncated
+            if self._potential is not None:
+                self._rewards[t] += self._shaped(terminated, truncated, info)
             finished.extend(info.finished)
         self._obs = obs_buffer[-1].copy()
         self.env_steps += self.unroll_length * self.envs.n_envs
@@ -85,3 +91,17 @@ class RolloutWorker:
                                 dones=self._dones.copy(),
                                 weight_version=np.full(self.envs.n_envs, version, dtype=np.int64))
         return batch, finished, timing
+
+    def _phi(self, distance_m: np.ndarray) -> np.ndarray:
+        """Phi(s) (N,) of the shaping (AlgoConfig.shaping_weight) from distances to data (N, U)."""
+        return -self._shaping * distance_m.mean(axis=1) / self.envs.params.l_max_m
+
+    def _shaped(self, terminated: np.ndarray, truncated: np.ndarray, info: BatchStepInfo) -> np.ndarray:
+        """F = gamma Phi(s') - Phi(s) of the slot just played (Phi = 0 at a termination), and Phi of the
+        states the envs are in now (a new episode's first state where one ended)."""
+        assert self._potential is not None and info.final_data_distance_m is not None
+        after = self._phi(info.final_data_distance_m)
+        shaped = self.policy.config.gamma * np.where(terminated, 0.0, after) - self._potential
+        ended = terminated | truncated
+        self._potential = np.where(ended, self._phi(self.envs.data_distance_m()), after) if ended.any() else after
+        return shaped
