@@ -68,6 +68,9 @@ def test_bounds_follow_the_scene_and_the_algorithm():
     # a penalty widens |r| by two events per UV; more data in the scene widens it too
     params = scene.sim_params()
     assert max_abs_reward(scene, params.replace(penalty=1.0)) == max_abs_reward(scene, params) + 2 * scene.n_uvs
+    shaped = bounds_for_run(TrainConfig(scene="tiny", algo_overrides={"shaping_weight": 0.5}), ClusterConfig())
+    assert shaped.max_abs_reward == pytest.approx(bounds.max_abs_reward + 1.99 * 0.5 * float(np.linalg.norm(
+        scene.workzone_m)) / params.l_max_m)
 
 
 def test_honest_episodes_stay_within_the_bounds():
@@ -88,6 +91,18 @@ def test_honest_episodes_stay_within_the_bounds():
 def test_an_honest_batch_passes(run):
     bounds, learner, batch = run
     bounds.check(batch, 0, learner.weight_version)
+
+
+def test_an_honest_batch_with_the_actors_shaping_passes():
+    train = TrainConfig(scene="tiny", algo_overrides={**SMALL, "shaping_weight": 5.0})
+    bounds = bounds_for_run(train, ClusterConfig())
+    algo = make_algo_config(train.algo, **train.algo_overrides)
+    envs = BatchedDisasterSim(load_scene("tiny"), n_envs=bounds.max_sequences)
+    policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, algo)
+    worker = RolloutWorker(envs, policy, algo.unroll_length, seed=1)
+    for _ in range(4):  # 60 slots: a whole tiny episode, its end included
+        batch, _, _ = worker.collect()
+        bounds.check(batch, 0, policy.version)
 
 
 @pytest.mark.parametrize("poison, message", [

@@ -15,7 +15,8 @@ field                   bound and why
                         every UV at full energy; every channel >= 0
 ``max_abs_reward``      eq 9's efficiency term is at most the scene's data over the cheapest slot that costs
                         energy (kappa <= 1, 1 - drop share <= 1); the penalty at most twice per UV (a refused
-                        move and its depletion, in one slot)
+                        move and its depletion, in one slot); plus the actor's shaping term, if any
+                        (|Phi| <= shaping_weight x the workzone's diagonal / l_max)
 ``min_behaviour_logp``  a component probability below float32's smallest normal cannot be drawn by the
                         actors' float32 inverse-CDF sampler, so the joint log-prob of U * 3 components is
                         above U * 3 * log(tiny)
@@ -59,6 +60,13 @@ def max_abs_reward(scene: Scene, params: SimParams) -> float:
     return efficiency + 2 * scene.n_uvs * params.penalty
 
 
+def max_abs_shaping(scene: Scene, params: SimParams, algo: AlgoConfig) -> float:
+    """The largest |F| = |gamma Phi(s') - Phi(s)| of ``AlgoConfig.shaping_weight``: no distance to data is
+    longer than the workzone's diagonal."""
+    diagonal_m = float(np.linalg.norm(scene.workzone_m))
+    return (1.0 + algo.gamma) * algo.shaping_weight * diagonal_m / params.l_max_m
+
+
 @dataclass(frozen=True)
 class TrajectoryBounds:
     """Magnitude and size bounds of a TrajectoryBatch; :meth:`check` raises ProtocolError("range")."""
@@ -85,7 +93,8 @@ class TrajectoryBounds:
         """The bounds of a run on ``scene`` with ``params`` (the scene's own merged with the run's)."""
         components = scene.n_uvs * ACTION_COMPONENTS_PER_UV
         return cls(unroll_length=algo.unroll_length, max_sequences=max_sequences,
-                   obs_channel_max=observation.channel_high(scene), max_abs_reward=max_abs_reward(scene, params),
+                   obs_channel_max=observation.channel_high(scene),
+                   max_abs_reward=max_abs_reward(scene, params) + max_abs_shaping(scene, params, algo),
                    min_behaviour_logp=components * float(np.log(np.finfo(np.float32).tiny)), actors=actors)
 
     def frame_bytes(self, obs_shape: tuple[int, ...]) -> int:
