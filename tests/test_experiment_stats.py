@@ -22,6 +22,7 @@ from disastervc.common.experiments.results import (
     Evaluation,
     ExperimentResult,
     ResultsSchemaError,
+    ResumeError,
     RunResult,
     load_results,
 )
@@ -286,8 +287,7 @@ def test_old_results_are_refused_with_what_to_do(folder, tmp_path):
 def test_a_failing_trajectory_picture_loses_no_results(tmp_path, monkeypatch):
     from disastervc.common.experiments import runner
 
-    made_up = _main({"DRL-DisasterVC(3D)": 1.5, "IMPALA": 0.4, "IMPACT": 0.6, "CA2C": 0.3, "SP": 1.0, "Random": 0.1})
-    monkeypatch.setattr(runner, "execute_plan", lambda *args, **kwargs: made_up.runs)
+    monkeypatch.setattr(runner, "execute_run", _fake_execute_run([]))
 
     def broken(*args, **kwargs):
         raise RuntimeError("no display")
@@ -298,5 +298,44 @@ def test_a_failing_trajectory_picture_loses_no_results(tmp_path, monkeypatch):
     assert result.trajectories == [] and any("trajectory pictures not drawn (RuntimeError: no display)" in line
                                              for line in lines)
     assert load_results(tmp_path / "results.json").rows[0].interval("sampled", "xi") == \
-        made_up.rows[0].interval("sampled", "xi")
+        result.rows[0].interval("sampled", "xi")
     assert "## The paper's claims, one by one" in (tmp_path / "report.md").read_text()
+
+
+def _fake_execute_run(calls: list[RunSpec], stop_after: int | None = None):
+    def execute_run(spec, preset, device="cpu", seed=0, show_progress=False):
+        if stop_after is not None and len(calls) == stop_after:
+            raise KeyboardInterrupt
+        calls.append(spec)
+        modes = preset.eval_modes if spec.learned else ("planned",)
+        return RunResult(spec=spec, evaluations={m: _evaluation(m, {"xi": 0.1}, 0.01, preset.eval_episodes, 0)
+                                                 for m in modes},
+                         train={"env_steps": 1, "updates": 1, "episodes": 0, "wall_s": 0.0} if spec.learned else None,
+                         curves={})
+    return execute_run
+
+
+def test_resume_keeps_the_finished_runs_and_runs_the_others(tmp_path, monkeypatch):
+    from disastervc.common.experiments import runner
+
+    first: list[RunSpec] = []
+    monkeypatch.setattr(runner, "draw_trajectories", lambda *args, **kwargs: [])
+    monkeypatch.setattr(runner, "execute_run", _fake_execute_run(first, stop_after=3))
+    with pytest.raises(KeyboardInterrupt):
+        runner.run_experiment("main", SMOKE, tmp_path, log=lambda line: None)
+    partial = json.loads((tmp_path / "partial-results.json").read_text())
+    assert len(partial["runs"]) == 3 and not (tmp_path / "results.json").exists()
+    with pytest.raises(ResumeError, match="another eval_seed"):
+        runner.run_experiment("main", SMOKE, tmp_path, seed=1, resume=True, log=lambda line: None)
+    # the CLI says the same for another preset, cleanly
+    refused = CliRunner().invoke(main, ["main", "--preset", "smoke", "--out", str(tmp_path), "--resume",
+                                        "--env-steps", "7"])
+    assert refused.exit_code == 2 and "another preset" in refused.output and "Traceback" not in refused.output
+    second: list[RunSpec] = []
+    monkeypatch.setattr(runner, "execute_run", _fake_execute_run(second))
+    lines: list[str] = []
+    result = runner.run_experiment("main", SMOKE, tmp_path, resume=True, log=lines.append)
+    planned = expand_seeds(PLANS["main"](SMOKE, tmp_path), SMOKE.seeds)
+    assert [run.spec for run in result.runs] == planned  # in plan order, the kept runs among them
+    assert second == planned[3:] and "resuming: 3 of 10 runs are in" in lines[0]
+    assert not (tmp_path / "partial-results.json").exists() and (tmp_path / "results.json").is_file()

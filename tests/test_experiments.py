@@ -274,6 +274,7 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     assert result.exit_code == 0, result.output
     report = (out / "report.md").read_text()
     data = json.loads((out / "results.json").read_text())
+    assert not (out / "partial-results.json").exists()  # kept only while the experiment runs
     command = f"dvc-experiment {experiment} --preset smoke --out {out} --device cpu --seed 0 --jobs 1"
     assert f"`{command}{' --seeds 1' if seeds else ''}`" in report
     assert PAPER_NUMBER_IN_REPORT[experiment] in report and "far from converged" in report

@@ -24,10 +24,16 @@ from disastervc.common.experiments.presets import PLANNER_MODE, CityShape, Prese
 from disastervc.common.experiments.stats import Interval, bootstrap_interval
 
 SCHEMA_VERSION = 2
+PARTIAL_NAME = "partial-results.json"
+"""The runs of an experiment finished so far (:class:`PartialResults`), beside where results.json will be."""
 
 
 class ResultsSchemaError(ValueError):
     """A results.json this code cannot render (an older schema, or not an experiment's results)."""
+
+
+class ResumeError(ValueError):
+    """A partial-results.json that ``--resume`` cannot go on from (another schema, preset or seed)."""
 
 
 @dataclass
@@ -223,3 +229,38 @@ def load_results(path: Path) -> ExperimentResult:
                             wall_s=data["wall_s"], runs=[_run_from_dict(run) for run in data["runs"]],
                             eval_seed=int(data.get("eval_seed", 0)), notes=list(data.get("notes", [])),
                             trajectories=list(data.get("trajectories", [])))
+
+
+@dataclass(frozen=True)
+class PartialResults:
+    """``partial-results.json``: the runs finished so far, rewritten after each (``--resume`` reads it)."""
+
+    path: Path
+    experiment: str
+    preset: Preset
+    eval_seed: int
+
+    def _identity(self) -> dict[str, Any]:
+        return {"experiment": self.experiment, "preset": self.preset.to_dict(), "eval_seed": self.eval_seed}
+
+    def save(self, runs: list[RunResult]) -> None:
+        document = {"schema": SCHEMA_VERSION, **self._identity(), "runs": [run.to_json_dict() for run in runs]}
+        temporary = self.path.with_suffix(".json.tmp")
+        temporary.write_text(json.dumps(document, allow_nan=False) + "\n")
+        temporary.replace(self.path)  # a kill mid-write leaves the previous file whole
+
+    def load(self) -> list[RunResult]:
+        """The runs of the file, if any; a :class:`ResumeError` if they were made with another preset or seed."""
+        if not self.path.is_file():
+            return []
+        data = json.loads(self.path.read_text())
+        if data.get("schema") != SCHEMA_VERSION:
+            raise ResumeError(f"{self.path} has schema {data.get('schema')}, not {SCHEMA_VERSION}: delete it "
+                                     "to start again")
+        made = {key: data.get(key) for key in self._identity()}
+        if made != json.loads(json.dumps(self._identity())):
+            differs = sorted(key for key, value in json.loads(json.dumps(self._identity())).items()
+                             if made[key] != value)
+            raise ResumeError(f"{self.path} was made with another {', '.join(differs)} than this command's: run "
+                             "with the same preset, options and --seed, or without --resume to start again")
+        return [_run_from_dict(run) for run in data["runs"]]

@@ -30,8 +30,10 @@ from disastervc.common.experiments.budget import run_cost_s
 from disastervc.common.experiments.plans import PLANS, RunSpec, expand_seeds
 from disastervc.common.experiments.presets import EXPERIMENTS, PLANNER_MODE, Preset
 from disastervc.common.experiments.results import (
+    PARTIAL_NAME,
     Evaluation,
     ExperimentResult,
+    PartialResults,
     ResultsSchemaError,
     RunResult,
     load_results,
@@ -167,8 +169,10 @@ def _timed_run(spec: RunSpec, preset: Preset, device: str, seed: int, show_progr
 
 
 def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed: int = 0, jobs: int = 1,
-                 log: Callable[[str], None] | None = None, show_progress: bool | None = None) -> list[RunResult]:
-    """Every run of ``specs``, in order (``jobs`` > 1: in that many spawned worker processes)."""
+                 log: Callable[[str], None] | None = None, show_progress: bool | None = None,
+                 on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
+    """Every run of ``specs``, in order (``jobs`` > 1: in that many spawned worker processes);
+    ``on_result`` is called with each run as it finishes (in this process)."""
     log = log or (lambda line: print(line, file=sys.stderr, flush=True))
     progress = ProgressLog(specs, preset, log)
     bars = preset.show_train_progress if show_progress is None else show_progress
@@ -179,6 +183,8 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
             result, run_s = _timed_run(spec, preset, device, seed, bars)
             results[index] = result
             progress.finished(index, result, run_s)
+            if on_result is not None:
+                on_result(result)
     else:
         threads = max(1, (os.cpu_count() or 1) // jobs)
         with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init,
@@ -193,6 +199,8 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
                 result, run_s = future.result()
                 results[index] = result
                 progress.finished(index, result, run_s)
+                if on_result is not None:
+                    on_result(result)
     return [result for result in results if result is not None]
 
 
@@ -228,11 +236,14 @@ def write_results(result: ExperimentResult, out: Path) -> None:
 
 def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cpu", seed: int = 0,
                    jobs: int = 1, command: str = "", log: Callable[[str], None] | None = None,
-                   show_progress: bool | None = None) -> ExperimentResult:
+                   show_progress: bool | None = None, resume: bool = False) -> ExperimentResult:
     """Plan, run every seed, and write ``out/results.json``, ``out/report.md`` and the plots.
 
     ``seed``: the first training seed (learned rows train at ``seed`` ... ``seed + preset.seeds - 1``)
-    and the seed of evaluation episode 0 of every policy.
+    and the seed of evaluation episode 0 of every policy. Each finished run is added to
+    ``out/partial-results.json`` as it ends; ``resume`` keeps the runs that file holds (made with the same
+    preset and seed, else a ValueError) and runs only the others. The file is removed once results.json
+    is written.
     """
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; known: {', '.join(EXPERIMENTS)}")
@@ -241,11 +252,25 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     started_utc = datetime.now(UTC).isoformat(timespec="seconds")
     started = time.perf_counter()
     specs = expand_seeds(PLANS[experiment](preset, out), preset.seeds, first_seed=seed)
-    runs = execute_plan(specs, preset, device=device, seed=seed, jobs=jobs, log=log, show_progress=show_progress)
+    partial = PartialResults(out / PARTIAL_NAME, experiment, preset, seed)
+    finished = partial.load() if resume else []
+    done = [spec for spec in specs if any(run.spec == spec for run in finished)]
+    if finished and log is not None:
+        log(f"resuming: {len(done)} of {len(specs)} runs are in {partial.path}")
+    partial.save(finished)
+
+    def keep(run: RunResult) -> None:
+        finished.append(run)
+        partial.save(finished)
+
+    execute_plan([spec for spec in specs if spec not in done], preset, device=device, seed=seed, jobs=jobs, log=log,
+                 show_progress=show_progress, on_result=keep)
+    runs = [next(run for run in finished if run.spec == spec) for spec in specs]
     result = ExperimentResult(experiment=experiment, preset=preset, command=command, machine=machine_info(device),
                               started_utc=started_utc, wall_s=time.perf_counter() - started, runs=runs,
                               eval_seed=seed)
     write_results(result, out)  # first, so that nothing a picture could break is lost
+    partial.path.unlink(missing_ok=True)
     try:
         result.trajectories = draw_trajectories(result, out, device)
     except Exception as exc:  # noqa: BLE001 - the pictures are an extra; the results are already written

@@ -23,6 +23,7 @@ import click
 import torch
 
 from disastervc.common.experiments.presets import EXPERIMENTS, PRESETS, Preset, get_preset
+from disastervc.common.experiments.results import PARTIAL_NAME, ResumeError
 from disastervc.common.experiments.runner import describe_plan, rewrite_report, run_experiment
 from disastervc.services.options import version_option
 
@@ -92,6 +93,9 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
               help="Override the preset's training seeds per learned row (planners are evaluated once).")
 @click.option("--train-progress/--no-train-progress", default=None,
               help="Draw each trainer's own progress bar (default: the preset's choice).")
+@click.option("--resume", is_flag=True,
+              help="Keep the runs OUT/partial-results.json holds (an interrupted run of the same command) and run "
+                   "only the others.")
 @click.option("--dry-run", is_flag=True,
               help="Train nothing: list the runs the experiment would make at this preset, each with its estimated "
                    "cost, and the budget statement.")
@@ -99,7 +103,7 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
               help="Train nothing: render report.md and the plots again from OUT/results.json.")
 def main(experiment: str, preset_name: str, out: Path | None, device: str, seed: int, jobs: int,
          env_steps: int | None, eval_episodes: int | None, seeds: int | None, train_progress: bool | None,
-         dry_run: bool, report_only: bool) -> None:
+         resume: bool, dry_run: bool, report_only: bool) -> None:
     """Run EXPERIMENT (main, ablation, heads-bk, pois, uvs or snr) and write its report."""
     device = _check_device(device)
     if dry_run:
@@ -127,11 +131,15 @@ def main(experiment: str, preset_name: str, out: Path | None, device: str, seed:
     previous = signal.signal(signal.SIGTERM, signal.default_int_handler)  # SIGTERM stops as Ctrl-C does
     try:
         result = run_experiment(experiment, preset, out, device=device, seed=seed, jobs=jobs, command=command,
-                                log=lambda line: click.echo(line, err=True), show_progress=train_progress)
+                                log=lambda line: click.echo(line, err=True), show_progress=train_progress,
+                                resume=resume)
     except KeyboardInterrupt:
         click.echo(f"interrupted: no report written; the training runs so far are in {out / 'runs'} "
-                   f"(each with its checkpoints)", err=True)
+                   f"(each with its checkpoints), the finished ones in {out / PARTIAL_NAME}: the same command "
+                   "with --resume goes on from there", err=True)
         sys.exit(130)
+    except ResumeError as exc:  # --resume with a partial-results.json of another preset or seed
+        raise click.UsageError(str(exc)) from None
     finally:
         signal.signal(signal.SIGTERM, previous)
     click.echo(f"{experiment} ({preset.name}): {len(result.runs)} runs in {result.wall_s:.1f} s")
