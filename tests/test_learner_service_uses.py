@@ -3,12 +3,10 @@ of one it holds, or the whole batch sent again with uses > 1) train but are not 
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
 import zmq
+from wire_helpers import serve_a_learner
 
 from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.learner import Learner
@@ -18,8 +16,7 @@ from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
-from disastervc.common.wire.protocol import encode
-from disastervc.common.wire.sockets import bound_endpoint, recv_message, send_message
+from disastervc.common.wire.sockets import bound_endpoint
 from disastervc.services.coordinator.cluster import free_port
 from disastervc.services.learner.service import LearnerService
 
@@ -45,22 +42,6 @@ def test_only_a_batchs_first_use_feeds_the_return_normaliser(tmp_path, sockets):
                             trajectories=f"tcp://127.0.0.1:{free_port()}")
     metrics = MetricsRegistry("learner", process_metrics=False)
     service = LearnerService(train, cluster, metrics)
-    stop = threading.Event()
-    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
-    thread.start()
-    try:
-        for seq, (kind, arrays, batch_id) in enumerate(answers, start=1):
-            request = recv_message(router, 30_000)
-            assert request is not None, "the learner asked for no batch"
-            frames = encode(kind, arrays, {"actor_id": 0, "batch_id": batch_id}, seq, "replay/stand-in")
-            assert send_message(router, [request[0], *frames])
-        for _ in range(600):  # bounded: 60 s
-            if metrics.registry.get_sample_value("dvc_learner_updates_total") == len(answers):
-                break
-            time.sleep(0.1)
-    finally:
-        stop.set()
-        thread.join(timeout=60)
-    assert not thread.is_alive()
+    serve_a_learner(service, router, answers, metrics, updates=len(answers))
     assert metrics.registry.get_sample_value("dvc_learner_updates_total") == len(answers)
     assert service.learner.return_scale.batches == 2  # the first use of batch 7, and batch 9

@@ -7,13 +7,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import threading
-import time
 
 import numpy as np
 import pytest
 import torch
 import zmq
+from wire_helpers import serve_a_learner
 
 from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.config import make_algo_config
@@ -28,8 +27,8 @@ from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.wire.bounds import TrajectoryBounds, bounds_for_run, max_abs_reward
-from disastervc.common.wire.protocol import ProtocolError, encode
-from disastervc.common.wire.sockets import bound_endpoint, recv_message, send_message
+from disastervc.common.wire.protocol import ProtocolError
+from disastervc.common.wire.sockets import bound_endpoint
 from disastervc.services.coordinator.cluster import free_port
 from disastervc.services.learner.service import LearnerService
 
@@ -185,23 +184,8 @@ def test_a_running_learner_rejects_poisoned_batches_and_its_updates_stay_finite(
                {"behaviour_logp": np.full_like(honest.behaviour_logp, -1e30)},
                {"weight_version": np.full_like(honest.weight_version, -2**62)}]
     answers = [{**honest.arrays(), **poison} for poison in poisons] + [honest.arrays()] * 2
-    stop = threading.Event()
-    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
-    thread.start()
-    try:
-        for seq, arrays in enumerate(answers, start=1):
-            request = recv_message(router, 30_000)
-            assert request is not None, "the learner asked for no batch"
-            assert send_message(router, [request[0], *encode("batch", arrays, {"actor_id": 0, "batch_id": seq},
-                                                             seq, "replay/stand-in")])
-        for _ in range(600):  # bounded: 60 s
-            if metrics.registry.get_sample_value("dvc_learner_updates_total") == 2:
-                break
-            time.sleep(0.1)
-    finally:
-        stop.set()
-        thread.join(timeout=60)
-    assert not thread.is_alive()
+    serve_a_learner(service, router, [("batch", arrays, seq) for seq, arrays in enumerate(answers, start=1)],
+                    metrics, updates=2)
     assert metrics.registry.get_sample_value("dvc_messages_rejected_total", {"reason": "range"}) == len(poisons)
     assert metrics.registry.get_sample_value("dvc_learner_updates_total") == 2
     assert metrics.registry.get_sample_value("dvc_learner_updates_skipped_total") == 0

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -45,3 +47,30 @@ class Sockets:
         for sock in self.opened:
             sock.close(linger=0)
         self.context.term()
+
+
+def serve_a_learner(service: Any, router: zmq.Socket, answers: list[tuple[str, dict[str, np.ndarray], int]],
+                    metrics: Any, updates: int) -> None:
+    """Run ``service`` (a LearnerService whose batches endpoint is ``router``'s) in a thread, answer its
+    batch requests with ``answers`` ((kind, arrays, batch_id), as a replay would), wait until it has made
+    ``updates`` updates (60 s at most), then stop it and check that it stopped."""
+    from disastervc.common.wire.protocol import encode
+    from disastervc.common.wire.sockets import recv_message, send_message
+
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        for seq, (kind, arrays, batch_id) in enumerate(answers, start=1):
+            request = recv_message(router, 30_000)
+            assert request is not None, "the learner asked for no batch"
+            frames = encode(kind, arrays, {"actor_id": 0, "batch_id": batch_id}, seq, "replay/stand-in")
+            assert send_message(router, [request[0], *frames])
+        for _ in range(600):  # bounded: 60 s
+            if metrics.registry.get_sample_value("dvc_learner_updates_total") == updates:
+                break
+            time.sleep(0.1)
+    finally:
+        stop.set()
+        thread.join(timeout=60)
+    assert not thread.is_alive()
