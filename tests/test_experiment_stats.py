@@ -338,4 +338,5 @@ def test_resume_keeps_the_finished_runs_and_runs_the_others(tmp_path, monkeypatc
     planned = expand_seeds(PLANS["main"](SMOKE, tmp_path), SMOKE.seeds)
     assert [run.spec for run in result.runs] == planned  # in plan order, the kept runs among them
     assert second == planned[3:] and "resuming: 3 of 10 runs are in" in lines[0]
+    assert "- Resumed: 3 of the 10 runs were made by an earlier" in (tmp_path / "report.md").read_text()
     assert not (tmp_path / "partial-results.json").exists() and (tmp_path / "results.json").is_file()

@@ -100,7 +100,8 @@ def _header(result: ExperimentResult) -> list[str]:
         *_budget_lines(result),
         f"- Machine: {machine['cpu_count']} CPU(s), {machine['platform']}, Python {machine['python']}, "
         f"torch {machine['torch']}, device {machine['device']}{gpu}",
-        f"- Started {result.started_utc}; wall time {result.wall_s:,.1f} s for {len(result.runs)} run(s)", "",
+        f"- Started {result.started_utc}; wall time {result.wall_s:,.1f} s for {len(result.runs)} run(s)",
+        *(f"- {note}" for note in result.notes), "",
         "## How to read this", "",
         "Each of our cells is a mean and its 95% interval, `mean [low, high]`: the mean over the training seeds "
         "of each seed's mean over the evaluation episodes, and a bootstrap that resamples the seeds and then the "

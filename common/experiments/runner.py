@@ -168,12 +168,16 @@ def _timed_run(spec: RunSpec, preset: Preset, device: str, seed: int, show_progr
     return result, time.perf_counter() - started
 
 
+def _stderr_line(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed: int = 0, jobs: int = 1,
                  log: Callable[[str], None] | None = None, show_progress: bool | None = None,
                  on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
     """Every run of ``specs``, in order (``jobs`` > 1: in that many spawned worker processes);
     ``on_result`` is called with each run as it finishes (in this process)."""
-    log = log or (lambda line: print(line, file=sys.stderr, flush=True))
+    log = log or _stderr_line
     progress = ProgressLog(specs, preset, log)
     bars = preset.show_train_progress if show_progress is None else show_progress
     results: list[RunResult | None] = [None] * len(specs)
@@ -247,6 +251,7 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     """
     if experiment not in EXPERIMENTS:
         raise ValueError(f"unknown experiment {experiment!r}; known: {', '.join(EXPERIMENTS)}")
+    log = log or _stderr_line
     preset = preset.for_experiment(experiment)
     out.mkdir(parents=True, exist_ok=True)
     started_utc = datetime.now(UTC).isoformat(timespec="seconds")
@@ -255,8 +260,11 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     partial = PartialResults(out / PARTIAL_NAME, experiment, preset, seed)
     finished = partial.load() if resume else []
     done = [spec for spec in specs if any(run.spec == spec for run in finished)]
-    if finished and log is not None:
+    notes = []
+    if finished:
         log(f"resuming: {len(done)} of {len(specs)} runs are in {partial.path}")
+        notes.append(f"Resumed: {len(done)} of the {len(specs)} runs were made by an earlier, interrupted invocation "
+                     "of this command; the wall time counts this invocation only.")
     partial.save(finished)
 
     def keep(run: RunResult) -> None:
@@ -268,14 +276,13 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
     runs = [next(run for run in finished if run.spec == spec) for spec in specs]
     result = ExperimentResult(experiment=experiment, preset=preset, command=command, machine=machine_info(device),
                               started_utc=started_utc, wall_s=time.perf_counter() - started, runs=runs,
-                              eval_seed=seed)
+                              eval_seed=seed, notes=notes)
     write_results(result, out)  # first, so that nothing a picture could break is lost
     partial.path.unlink(missing_ok=True)
     try:
         result.trajectories = draw_trajectories(result, out, device)
     except Exception as exc:  # noqa: BLE001 - the pictures are an extra; the results are already written
-        (log or (lambda line: print(line, file=sys.stderr, flush=True)))(
-            f"trajectory pictures not drawn ({type(exc).__name__}: {exc}); results.json and report.md are written")
+        log(f"trajectory pictures not drawn ({type(exc).__name__}: {exc}); results.json and report.md are written")
         return result
     if result.trajectories:
         write_results(result, out)
