@@ -1,10 +1,12 @@
-"""Run an experiment's plan: train each learned algorithm (SerialTrainer), evaluate every run with the
-section 6.2 protocol (``evaluate``), read the learning curves back from TensorBoard, and write
-``results.json``, ``report.md`` and the PNG plots into the output folder.
+"""Run an experiment's plan: train each learned row once per seed (SerialTrainer), evaluate every trained
+policy with the section 6.2 protocol (``evaluate``) with sampled and with greedy actions and every planner
+once, read the learning curves back from TensorBoard, and write ``results.json`` (with intervals and the
+claims' verdicts), ``report.md`` and the PNG plots into the output folder.
 
 Runs go one after another, or ``jobs`` at a time in worker processes (each with its share of the
 CPU threads). Progress lines say which run of how many is going and an ETA weighted by each run's
-expected cost.
+expected cost (:mod:`.budget`). Each finished run is kept in ``partial-results.json`` until the end, so
+``resume`` can go on after an interruption.
 """
 
 from __future__ import annotations
