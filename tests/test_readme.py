@@ -72,4 +72,4 @@ def test_help_texts_agree_with_the_readme():
         assert "--eval-episodes INTEGER RANGE Episodes scored at the end" in text and "sampled" in text
         assert "Greedy" not in text
     experiment = " ".join(CliRunner().invoke(COMMANDS["dvc-experiment"], ["--help"]).output.split())
-    assert "hours" not in experiment and "about half an hour" in experiment and "about half an hour" in README
+    assert "up to about 2 h by estimate" in experiment and "up to about 2 h by estimate" in README

@@ -74,9 +74,8 @@ def _command_line(experiment: str, preset: str, out: Path, device: str, seed: in
 @version_option
 @click.argument("experiment", type=click.Choice(EXPERIMENTS))
 @click.option("--preset", "preset_name", type=click.Choice(tuple(PRESETS)), default="smoke", show_default=True,
-              help="Scale: smoke (minutes, CI), cpu (2 cores: each experiment up to about 120 min, estimated, "
-                   "its budget stated in its report; the earlier one-seed, 10-episode cpu preset took about half an "
-                   "hour for main or ablation), paper (the paper's; GPU).")
+              help="Scale: smoke (minutes, CI), cpu (2 cores: each experiment up to about 2 h by estimate, its "
+                   "budget stated in its report; --dry-run lists the runs and their cost), paper (the paper's; GPU).")
 @click.option("--out", type=click.Path(file_okay=False, path_type=Path), default=None,
               help="Output folder (default experiments/EXPERIMENT-PRESET).")
 @click.option("--device", default="cpu", show_default=True, help="Learner and evaluation device: cpu, cuda, cuda:N.")
