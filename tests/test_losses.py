@@ -234,3 +234,18 @@ def test_normalized_advantages_make_the_policy_term_blind_to_the_reward_scale(su
 
     assert loss(10.0, True) == pytest.approx(loss(1.0, True), rel=1e-5)
     assert loss(10.0, False) == pytest.approx(10 * loss(1.0, False), rel=1e-5)
+
+
+def test_a_linear_lr_schedule_falls_to_five_percent_and_the_learner_applies_it():
+    from disastervc.common.algos.learner import Learner
+
+    constant = make_algo_config("drl-disastervc", lr=1e-3)
+    linear = make_algo_config("drl-disastervc", lr=1e-3, lr_schedule="linear")
+    assert [constant.lr_at(p) for p in (0.0, 0.5, 2.0)] == [1e-3] * 3
+    assert [linear.lr_at(p) for p in (-1.0, 0.0, 0.5, 1.0, 3.0)] == pytest.approx([1e-3, 1e-3, 5.25e-4, 5e-5, 5e-5])
+    learner = Learner(make_algo_config("drl-disastervc", lr=1e-3, lr_schedule="linear", ego_channels=(4, 4),
+                                       fc_width=16, use_pc=False), (2, 5, 15, 15), 2, (5, 8, 5))
+    learner.set_progress(0.5)
+    assert [group["lr"] for group in learner.optimizer.param_groups] == pytest.approx([5.25e-4])
+    with pytest.raises(ValueError, match="lr_schedule must be one of"):
+        make_algo_config("drl-disastervc", lr_schedule="cosine")

@@ -16,6 +16,9 @@ from typing import Any
 ALGO_NAMES = ("drl-disastervc", "impala", "impact", "ca2c")
 SURROGATES = ("gae-vtrace-clip", "vtrace", "nstep")
 ARCHITECTURES = ("ego", "paper")
+LR_SCHEDULES = ("constant", "linear")
+LINEAR_LR_FINAL_FRACTION = 0.05
+"""Where ``lr_schedule = "linear"`` ends, as a fraction of ``lr``."""
 OPTIMIZERS = ("adam", "rmsprop")
 
 
@@ -27,6 +30,10 @@ class AlgoConfig:
     """Which preset this config came from (one of ``ALGO_NAMES``); checkpoints are checked against it."""
     lr: float = 7e-4
     """Learning rate of the optimizer (section 6.2)."""
+    lr_schedule: str = "constant"
+    """Beyond the paper: ``"constant"`` (the paper's single lr) or ``"linear"``: lr falls linearly with the
+    run's progress (env steps learned from / the budget) to 5% of ``lr`` at the end, as PPO
+    implementations do, so late updates cannot undo what the policy learned."""
     optimizer: str = "adam"
     """``"adam"`` or ``"rmsprop"`` (IMPALA's choice). Ours: Adam is less sensitive to its epsilon."""
     gamma: float = 0.99
@@ -137,6 +144,8 @@ class AlgoConfig:
             raise ValueError(f"surrogate must be one of {SURROGATES}, got {self.surrogate!r}")
         if self.architecture not in ARCHITECTURES:
             raise ValueError(f"architecture must be one of {ARCHITECTURES}, got {self.architecture!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {LR_SCHEDULES}, got {self.lr_schedule!r}")
         if self.optimizer not in OPTIMIZERS:
             raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {self.optimizer!r}")
         self._check_ranges()
@@ -189,6 +198,13 @@ class AlgoConfig:
     def sequences_per_batch(self) -> int:
         """B of a :class:`~disastervc.common.algos.batch.TrajectoryBatch`: batch_size // unroll_length."""
         return self.batch_size // self.unroll_length
+
+    def lr_at(self, progress: float) -> float:
+        """The learning rate at ``progress`` (0 = start, 1 = the budget; clamped) under ``lr_schedule``."""
+        if self.lr_schedule == "constant":
+            return self.lr
+        done = min(max(progress, 0.0), 1.0)
+        return self.lr * (1.0 - (1.0 - LINEAR_LR_FINAL_FRACTION) * done)
 
     @property
     def per_move_policy(self) -> bool:

@@ -203,6 +203,12 @@ class Learner:
         self.optimizer.step()
         return float(grad_norm)
 
+    def set_progress(self, progress: float) -> None:
+        """Set the optimizer's learning rate for the run's ``progress`` (0..1) by ``lr_schedule``."""
+        lr = self.config.lr_at(progress)
+        for group in self.optimizer.param_groups:
+            group["lr"] = lr
+
     def sync_target(self) -> None:
         """Target network <- online network (Algorithm 2, line 13)."""
         if self.target_model is None:

@@ -203,6 +203,7 @@ class SerialTrainer:
         first_use = self.replay.peek_uses() == 0
         item = self.replay.sample()
         assert item is not None, "the learner only samples a non-empty RER"
+        self.learner.set_progress(self.env_steps / self.config.total_env_steps)
         stats = stats_to_dict(self.learner.update(item, first_use=first_use))
         if self.learner.should_publish():
             self._broadcast(*self.learner.publish_weights())

@@ -105,6 +105,8 @@ class LearnerService:
         self.obs_shape, self.n_uvs, self.action_dims = probe.obs_shape, probe.n_uvs, probe.action_dims
         self.learner = Learner(self.algo, self.obs_shape, self.n_uvs, self.action_dims, device=train.device)
         self.env_steps = 0
+        self.fresh_transitions = 0
+        """Transitions of first uses trained on (env steps learned from), the progress of lr_schedule."""
         self.tracker = EpisodeTracker()
         if train.resume:
             self._resume()
@@ -164,6 +166,7 @@ class LearnerService:
         document = load_checkpoint(path, map_location=self.train.device)
         self.learner.load_state_dict(document["learner"])
         self.env_steps = int(document.get("env_steps", 0))
+        self.fresh_transitions = int(document.get("fresh_transitions", 0))
         log.info("resumed from %s: update %d, weight version %d", path, self.learner.updates,
                  self.learner.weight_version)
 
@@ -319,6 +322,9 @@ class LearnerService:
     def _update(self, batch: TrajectoryBatch, scalars: ScalarWriter, first_use: bool = True) -> None:
         started = time.perf_counter()
         skipped = self.learner.skipped_updates
+        if first_use:  # the run's progress for lr_schedule: env steps learned from, over the budget
+            self.fresh_transitions += batch.n_transitions
+        self.learner.set_progress(self.fresh_transitions / self.train.total_env_steps)
         stats = stats_to_dict(self.learner.update(batch, first_use=first_use))
         self.m_update_s.inc(time.perf_counter() - started)
         if self.learner.skipped_updates > skipped:
@@ -341,7 +347,8 @@ class LearnerService:
 
     def checkpoint(self) -> Path:
         payload = {"algo": self.algo.to_dict(), "learner": self.learner.state_dict(),
-                   "env_steps": self.env_steps, "episodes": self.tracker.episodes, "scene": self.scene.name}
+                   "env_steps": self.env_steps, "episodes": self.tracker.episodes, "scene": self.scene.name,
+                   "fresh_transitions": self.fresh_transitions}
         path = save_checkpoint(self.run_dir / "checkpoints", self.learner.updates, payload)
         self.last_checkpoint_update = self.learner.updates
         self.m_checkpoints.inc()
