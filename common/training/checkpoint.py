@@ -6,6 +6,7 @@ loading it cannot run code. An interrupted write leaves the previous checkpoint 
 
 from __future__ import annotations
 
+import logging
 import os
 import re
 import tempfile
@@ -14,6 +15,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "disastervc-checkpoint/1"
 _NAME = re.compile(r"^update-(\d{9})\.pth$")
@@ -40,6 +43,7 @@ def save_checkpoint(folder: Path, updates: int, payload: dict[str, Any], keep: i
     finally:
         temporary.unlink(missing_ok=True)
     _link_latest(folder, target)
+    _fsync_folder(folder)  # the renames themselves survive a power cut only once the folder is synced
     for old in sorted(p for p in folder.iterdir() if p.name <= target.name and _NAME.match(p.name))[:-keep]:
         old.unlink(missing_ok=True)
     return target
@@ -53,6 +57,34 @@ def _link_latest(folder: Path, target: Path) -> None:
     except OSError:
         latest_tmp.write_bytes(target.read_bytes())
     os.replace(latest_tmp, folder / "latest.pth")
+
+
+def _fsync_folder(folder: Path) -> None:
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
+def load_latest_checkpoint(folder: Path, map_location: str | torch.device = "cpu"
+                           ) -> tuple[Path, dict[str, Any]] | None:
+    """The newest readable checkpoint in ``folder``: ``latest.pth``, or where that is unreadable (a
+    torn disk, a bad copy) the numbered files from the newest down, each refusal logged. None when the
+    folder holds no checkpoint; CheckpointError when it holds only unreadable ones."""
+    latest = latest_checkpoint(folder)
+    numbered = sorted((p for p in folder.iterdir() if _NAME.match(p.name)), reverse=True) if folder.is_dir() else []
+    candidates = ([latest] if latest is not None else []) + numbered
+    if not candidates:
+        return None
+    errors = []
+    for path in candidates:
+        try:
+            return path, load_checkpoint(path, map_location=map_location)
+        except CheckpointError as exc:
+            log.warning("%s; trying the previous checkpoint", exc)
+            errors.append(str(exc))
+    raise CheckpointError(f"no readable checkpoint in {folder}: {'; '.join(errors)}")
 
 
 def latest_checkpoint(folder: Path) -> Path | None:

@@ -20,7 +20,7 @@ from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.algos.rer import RepetitiveReplay
 from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.sim.scene import load_scene
-from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from disastervc.common.training.checkpoint import load_latest_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.evaluation import evaluate_policy
@@ -101,10 +101,10 @@ class SerialTrainer:
         self._broadcast(*self.learner.publish_weights())
 
     def _resume(self) -> None:
-        path = latest_checkpoint(self.run_dir / "checkpoints")
-        if path is None:
+        found = load_latest_checkpoint(self.run_dir / "checkpoints", map_location=self.config.device)
+        if found is None:
             raise FileNotFoundError(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}")
-        document = load_checkpoint(path, map_location=self.config.device)
+        path, document = found
         if document.get("algo") != self.algo.to_dict():
             raise ValueError(f"--resume: {path} was trained with a different algorithm config")
         self.learner.load_state_dict(document["learner"])

@@ -33,7 +33,7 @@ from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
-from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint, save_checkpoint
+from disastervc.common.training.checkpoint import load_latest_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
@@ -159,11 +159,11 @@ class LearnerService:
             ("kappa", catalogue.EPISODE_KAPPA), ("xi", catalogue.EPISODE_XI))}
 
     def _resume(self) -> None:
-        path = latest_checkpoint(self.run_dir / "checkpoints")
-        if path is None:
+        found = load_latest_checkpoint(self.run_dir / "checkpoints", map_location=self.train.device)
+        if found is None:
             log.warning("--resume: no checkpoint in %s, starting fresh", self.run_dir / "checkpoints")
             return
-        document = load_checkpoint(path, map_location=self.train.device)
+        path, document = found
         self.learner.load_state_dict(document["learner"])
         self.env_steps = int(document.get("env_steps", 0))
         self.fresh_transitions = int(document.get("fresh_transitions", 0))
