@@ -197,3 +197,13 @@ def test_overrides_win_skip_none_and_merge_nested_sections() -> None:
 def test_overriding_through_a_value_is_an_error() -> None:
     with pytest.raises(ConfigError, match="'seed.x': seed is not a section"):
         merge_overrides({"seed": 1}, {"seed.x": 2})
+
+
+@pytest.mark.parametrize(("name", "text"), [("deep.json", "[" * 100_000 + "]" * 100_000),
+                                            ("deep.toml", "x = " + "[" * 100_000 + "]" * 100_000),
+                                            ("deep.yaml", "x: " + "[" * 100_000 + "]" * 100_000)])
+def test_a_deeply_nested_config_is_a_config_error(tmp_path: Path, name: str, text: str) -> None:
+    path = tmp_path / name
+    path.write_text(text)
+    with pytest.raises(ConfigError, match="nested too deeply to be a config"):
+        load_config_file(path)

@@ -77,6 +77,8 @@ def broken(path, value):
     (("obstacles", 0, "max_m"), [90, 150, 80], r"obstacles\[0\]: inverted"),
     (("params", "snr_threshold"), 3, r"unknown parameter 'snr_threshold'"),
     (("params", "T"), 0, r"params\.T must be at least 1"),
+    (("params", "n_polar"), 10**6, r"= 40,000,000 moves per UV; at most 20,000"),
+    (("workzone_m",), [1e7, 1e7, 200], r"workzone_m: .* observation cubes of 20 m; at most 4,000,000"),
     (("params", "service_radius_m"), -5.0, r"params\.service_radius_m must be a finite number of metres >= 0"),
     (("params", "service_radius_m"), float("inf"), r"params\.service_radius_m must be a finite number"),
     (("params", "service_radius_m"), float("nan"), r"params\.service_radius_m must be a finite number"),
@@ -98,6 +100,13 @@ def test_the_service_radius_is_optional_and_resolves(radius, resolved):
     assert scene.sim_params().resolved_service_radius_m == pytest.approx(resolved, abs=1e-4)
     assert scene.sim_params().resolved_dict()["service_radius_m"] == pytest.approx(resolved, abs=1e-4)
     assert scene_from_dict(scene.to_dict()).params == scene.params  # null round-trips through a file
+
+
+def test_a_deeply_nested_scene_file_is_a_scene_error(tmp_path):
+    path = tmp_path / "deep.json"
+    path.write_text("[" * 100_000 + "]" * 100_000)
+    with pytest.raises(SceneError, match="nested too deeply to be a scene"):
+        load_scene(str(path))
 
 
 def test_a_missing_file_or_bad_json_is_a_scene_error(tmp_path):

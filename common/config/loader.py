@@ -50,11 +50,16 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     return values
 
 
+TOO_DEEP = "nested too deeply to be a config (sections hold values, lists and small tables)"
+
+
 def _parse_toml(path: Path, text: str) -> Any:
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:  # its message ends "(at line L, column C)"
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{path}: {TOO_DEEP}") from None
 
 
 def _parse_json(path: Path, text: str) -> Any:
@@ -62,6 +67,8 @@ def _parse_json(path: Path, text: str) -> Any:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise ConfigError(f"{path}:{exc.lineno}:{exc.colno}: invalid JSON: {exc.msg}") from exc
+    except RecursionError:
+        raise ConfigError(f"{path}: {TOO_DEEP}") from None
 
 
 def _parse_yaml(path: Path, text: str) -> Any:
@@ -77,6 +84,8 @@ def _parse_yaml(path: Path, text: str) -> Any:
         raise ConfigError(f"{where}: invalid YAML: {exc.problem or exc.context}") from exc
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: invalid YAML: {exc}") from exc
+    except RecursionError:
+        raise ConfigError(f"{path}: {TOO_DEEP}") from None
     return {} if values is None else values
 
 

@@ -12,6 +12,8 @@ from dataclasses import dataclass, fields
 from typing import Any
 
 SPEED_OF_LIGHT_MPS = 299_792_458.0
+MAX_MOVES = 20_000
+"""Largest move table (n_polar x n_azimuth x n_distance) a scene may ask for."""
 
 
 @dataclass(frozen=True)
@@ -73,7 +75,8 @@ class SimParams:
     """Divisions of the move length over [0, l_max_m]; index 0 hovers."""
     penalty: float = 0.0
     """rho_t of eq 9 per event: a UV whose move was refused (obstacle or workzone edge), or a UV
-    that runs out of energy (once). Default 0, measured: since dropped data stays at the PoI, the
+    that runs out of energy (once). Default 0, measured under the first reading of the serviced set
+    (every UV servicing PoIs out of range, so dropping most of what it moved): since dropped data stays at the PoI, the
     collection term earns only 0.001-0.1 a slot (it is multiplied by 1 - drop share, near 0.1 while
     most PoIs hold data), and with any penalty from 0.02 up every learner we trained on the tiny scene
     settled on hovering at the start instead of learning to avoid walls. A refused move still costs
@@ -87,6 +90,11 @@ class SimParams:
         for name in ("T", "n_serviced", "n_azimuth"):
             if getattr(self, name) < 1:
                 raise ValueError(f"params.{name} must be at least 1, got {getattr(self, name)}")
+        divisions = self.n_polar * self.n_azimuth * self.n_distance
+        if divisions > MAX_MOVES:
+            raise ValueError(f"params.n_polar x n_azimuth x n_distance = {self.n_polar} x {self.n_azimuth} x "
+                             f"{self.n_distance} = {divisions:,} moves per UV; at most {MAX_MOVES:,} (the policy "
+                             "scores every one; the default 5 x 8 x 5 is 200)")
         for name in ("n_polar", "n_distance"):
             if getattr(self, name) < 2:
                 raise ValueError(f"params.{name} must be at least 2 (linspace end points), "

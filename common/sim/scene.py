@@ -34,6 +34,8 @@ from disastervc.common.sim.params import SimParams, check_param_names
 
 SCENE_FORMAT = "disastervc-scene/1"
 OBSTACLE_KINDS = ("building", "collapsed", "ruin")
+MAX_GRID_CUBES = 4_000_000
+"""Largest observation grid a scene may make (each env holds 2 float32 channels of it: 32 MB here)."""
 _TOP_LEVEL_KEYS = {"format", "name", "workzone_m", "obstacles", "pois", "uv_start_m", "params"}
 
 
@@ -123,6 +125,8 @@ def scene_from_json(text: str, source: str = "<string>") -> Scene:
         raw = json.loads(text)
     except json.JSONDecodeError as exc:
         raise SceneError(f"{source}: not valid JSON: {exc}") from None
+    except RecursionError:
+        raise SceneError(f"{source}: nested too deeply to be a scene (a scene is at most four levels deep)") from None
     return scene_from_dict(raw, source)
 
 
@@ -146,6 +150,12 @@ def scene_from_dict(raw: Any, source: str = "<dict>") -> Scene:
     workzone = _vector(raw["workzone_m"], f"{source}: workzone_m")
     if np.any(workzone <= 0):
         raise SceneError(f"{source}: workzone_m: every side must be positive, got {workzone.tolist()}")
+    from disastervc.common.sim.observation import CUBE_M  # observation imports this module
+
+    cubes = float(np.prod(np.ceil(workzone / CUBE_M)))
+    if cubes > MAX_GRID_CUBES:
+        raise SceneError(f"{source}: workzone_m: {workzone.tolist()} is {cubes:.3g} observation cubes of {CUBE_M:g} m; "
+                         f"at most {MAX_GRID_CUBES:,} (the paper's 1000 x 1000 x 200 m is 25,000)")
 
     obstacle_min, obstacle_max, kinds = _obstacles(raw.get("obstacles", []), workzone, source)
     poi_pos, poi_data = _pois(raw["pois"], workzone, obstacle_min, obstacle_max, source)
