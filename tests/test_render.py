@@ -16,6 +16,7 @@ from matplotlib.image import imread
 from disastervc.common.sim import DisasterSimEnv, load_scene
 from disastervc.common.sim.render import (
     KIND_COLOURS,
+    UNPLAYED_POI_COLOUR,
     UV_COLOURS,
     _title,
     render_scene_png,
@@ -43,16 +44,25 @@ def _colour_pixels(image: np.ndarray, hex_colour: str, alpha: float = 1.0, toler
     return int((np.linalg.norm(image[..., :3] - rgb, axis=-1) < tolerance).sum())
 
 
-def test_top_view_rgb_draws_obstacles_pois_and_uvs() -> None:
+def test_top_view_rgb_draws_obstacles_pois_uvs_and_a_legend() -> None:
     env = _played_tiny()
     image = top_view_rgb(env.scene, np.asarray(env.trajectory_m), env.core.poi_collected_mbit[0], pixels=300)
     assert image.shape == (300, 300, 3) and image.dtype == np.uint8
-    # the building spans x 40..100, y 40..90 m; at 1 px/m its middle (70, 65) is row 300-1-65
-    np.testing.assert_array_equal(image[300 - 1 - 65, 55], [160, 160, 160])
-    # uv 1 is drawn last, so every position it visited shows its colour (orange)
-    for x_m, y_m, _ in np.asarray(env.trajectory_m)[:, 1]:
-        np.testing.assert_array_equal(image[300 - 1 - int(y_m), int(x_m)], [255, 127, 14])
-    assert (image == [31, 119, 180]).all(axis=-1).sum() >= 3  # uv 0's positions away from uv 1's
+    pixels = image.astype(float) / 255.0
+    assert _colour_pixels(pixels, KIND_COLOURS["building"], alpha=0.8) > 100
+    for colour in UV_COLOURS[:2]:  # each UV's path, markers and legend line: more than a couple of pixels
+        assert _colour_pixels(pixels, colour, alpha=0.9, tolerance=0.15) > 40, colour
+    assert (image.min(axis=-1) < 60).sum() > 300  # dark text: the legend's labels, the axes and the title
+
+
+def test_a_scene_alone_shows_its_pois_as_holding_data_not_as_uncollected(tmp_path: Path) -> None:
+    scene = load_scene("small-city")
+    alone = imread(render_scene_png(scene, tmp_path / "scene.png", dpi=60))[..., :3]
+    played = imread(render_trajectory_png(scene, scene.uv_start_m[None].repeat(2, axis=0), np.zeros(scene.n_pois),
+                                          tmp_path / "played.png", dpi=60))[..., :3]
+    assert _colour_pixels(alone, UNPLAYED_POI_COLOUR, tolerance=0.1) > 20
+    uncollected = "#a50026"  # the colour map's 0% collected
+    assert _colour_pixels(alone, uncollected, tolerance=0.1) < _colour_pixels(played, uncollected, tolerance=0.1)
 
 
 def test_trajectory_png_has_both_views_and_every_colour(tmp_path: Path) -> None:

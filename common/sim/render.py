@@ -1,6 +1,6 @@
 """Pictures of a scene and UV trajectories (the paper's Figure 3, drawn without Unity).
 
-- :func:`top_view_rgb`: a fast (H, W, 3) uint8 top view for ``env.render()``.
+- :func:`top_view_rgb`: the top view with its legend as an (H, W, 3) uint8 image for ``env.render()``.
 - :func:`render_trajectory_png` / :func:`render_scene_png`: a PNG with a 3D view and a top view side by
   side (matplotlib, Agg canvas on a ``Figure`` object, so pyplot's global state is never touched).
 - :func:`render_trajectory_html`: a self-contained interactive 3D page (plotly, the library embedded,
@@ -29,6 +29,8 @@ from disastervc.common.sim.scene import OBSTACLE_KINDS, Scene
 KIND_COLOURS = {"building": "#7f93ab", "collapsed": "#c8884a", "ruin": "#6e5a4b"}
 UV_COLOURS = ("#1f3fbf", "#8e24aa", "#111111", "#00acc1", "#e91e63", "#5d4037")
 POI_COLOURMAP = "RdYlGn"
+UNPLAYED_POI_COLOUR = "#2b8cbe"
+"""PoIs of a scene drawn alone (nothing played, so nothing collected to colour them by)."""
 MIN_Z_ASPECT = 0.35
 """The 3D views stretch height up to this fraction of the widest side: a 200 m tall, 1000 m wide
 workzone drawn to scale is too flat to see which PoIs sit on walls and roofs."""
@@ -39,26 +41,22 @@ METRIC_LABELS = (("zeta", "ζ collected {:.3f}"), ("sigma", "σ lost {:.3f}"), (
 
 def top_view_rgb(scene: Scene, trajectory_m: np.ndarray, poi_collected_mbit: np.ndarray,
                  pixels: int = 400) -> np.ndarray:
-    """A top view as an (H, W, 3) uint8 image: obstacles grey, PoIs from red (full) to green (collected),
-    UV positions so far one colour per UV. trajectory_m: (steps, U, 3)."""
-    scale = pixels / float(max(scene.workzone_m[0], scene.workzone_m[1]))
-    height, width = int(scene.workzone_m[1] * scale), int(scene.workzone_m[0] * scale)
-    image = np.full((height, width, 3), 255, dtype=np.uint8)
-    for low, high in zip(scene.obstacle_min_m, scene.obstacle_max_m, strict=True):
-        x0, y0 = (low[:2] * scale).astype(int)
-        x1, y1 = (high[:2] * scale).astype(int)
-        image[height - y1:height - y0, x0:x1] = 160
-    served = np.clip(poi_collected_mbit / scene.poi_data_mbit, 0.0, 1.0)
-    for (x, y, _), fraction in zip(scene.poi_position_m, served, strict=True):
-        px, py = min(int(x * scale), width - 1), min(int(y * scale), height - 1)
-        image[max(height - 1 - py - 1, 0):height - py + 1, max(px - 1, 0):px + 2] = (
-            int(255 * (1 - fraction)), int(200 * fraction), 0)
-    palette = np.array([[31, 119, 180], [255, 127, 14], [148, 103, 189], [23, 190, 207], [227, 119, 194]])
-    for step in trajectory_m:
-        for uv, (x, y, _) in enumerate(step):
-            px, py = min(int(x * scale), width - 1), min(int(y * scale), height - 1)
-            image[height - 1 - py, px] = palette[uv % len(palette)]
-    return image
+    """The top view of :func:`render_trajectory_png` (obstacles by kind, PoIs from red (full) to green
+    (collected), each UV's path in its colour with start and end markers, and a legend) as an (H, W, 3)
+    uint8 image about ``pixels`` wide, for ``env.render()``. trajectory_m: (steps, U, 3)."""
+    trajectory, served = _checked(scene, trajectory_m, poi_collected_mbit)
+    dpi = 100
+    figure = Figure(figsize=(pixels / dpi, pixels / dpi * scene.workzone_m[1] / scene.workzone_m[0]), dpi=dpi)
+    canvas = FigureCanvasAgg(figure)
+    ax = figure.add_axes((0.1, 0.08, 0.88, 0.86))
+    _draw_top(ax, scene, trajectory, served, Normalize(vmin=0.0, vmax=1.0))
+    ax.set_title(f"slot {trajectory.shape[0] - 1}", fontsize=8)
+    ax.tick_params(labelsize=6)
+    ax.xaxis.label.set_size(7)
+    ax.yaxis.label.set_size(7)
+    ax.legend(handles=_legend_handles(scene, trajectory), loc="upper right", fontsize=6, framealpha=0.9)
+    canvas.draw()
+    return np.asarray(canvas.buffer_rgba())[..., :3].copy()
 
 
 def _checked(scene: Scene, trajectory_m: np.ndarray, poi_collected_mbit: np.ndarray
@@ -100,7 +98,14 @@ def _kinds(scene: Scene) -> tuple[str, ...]:
     return scene.obstacle_kinds or ("building",) * scene.n_obstacles
 
 
-def _draw_3d(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm: Normalize) -> None:
+def _poi_colours(served: np.ndarray, played: bool) -> dict:
+    """Scatter colours of the PoIs: by collected fraction, or one colour on a scene not played."""
+    return {"c": served, "cmap": POI_COLOURMAP, "norm": Normalize(vmin=0.0, vmax=1.0)} if played \
+        else {"color": UNPLAYED_POI_COLOUR}
+
+
+def _draw_3d(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm: Normalize,
+             played: bool = True) -> None:
     kinds = _kinds(scene)
     for kind in OBSTACLE_KINDS:
         faces = [face for i, k in enumerate(kinds) if k == kind
@@ -108,8 +113,8 @@ def _draw_3d(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm:
         if faces:
             ax.add_collection3d(Poly3DCollection(faces, facecolor=KIND_COLOURS[kind], edgecolor="#33333366",
                                                  linewidths=0.3, alpha=0.45))
-    ax.scatter(*scene.poi_position_m.T, c=served, cmap=POI_COLOURMAP, norm=norm, s=14, edgecolors="k",
-               linewidths=0.3, depthshade=False)
+    ax.scatter(*scene.poi_position_m.T, **_poi_colours(served, played), s=14, edgecolors="k", linewidths=0.3,
+               depthshade=False)
     for uv in range(trajectory.shape[1]):
         colour = UV_COLOURS[uv % len(UV_COLOURS)]
         path = trajectory[:, uv]
@@ -129,7 +134,8 @@ def _draw_3d(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm:
     ax.set_title("3D view")
 
 
-def _draw_top(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm: Normalize):
+def _draw_top(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm: Normalize,
+              played: bool = True):
     """Top view; returns the PoI scatter (for the colour bar)."""
     order = np.argsort(scene.obstacle_max_m[:, 2])  # taller boxes on top, as seen from above
     kinds = _kinds(scene)
@@ -138,8 +144,8 @@ def _draw_top(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm
         ax.add_patch(Rectangle((low[0], low[1]), high[0] - low[0], high[1] - low[1],
                                facecolor=KIND_COLOURS[kinds[i]], edgecolor="#333333", linewidth=0.4,
                                alpha=0.8))
-    pois = ax.scatter(scene.poi_position_m[:, 0], scene.poi_position_m[:, 1], c=served, cmap=POI_COLOURMAP,
-                      norm=norm, s=16, edgecolors="k", linewidths=0.3, zorder=3)
+    pois = ax.scatter(scene.poi_position_m[:, 0], scene.poi_position_m[:, 1], **_poi_colours(served, played),
+                      s=16, edgecolors="k", linewidths=0.3, zorder=3)
     for uv in range(trajectory.shape[1]):
         colour = UV_COLOURS[uv % len(UV_COLOURS)]
         path = trajectory[:, uv]
@@ -156,10 +162,13 @@ def _draw_top(ax, scene: Scene, trajectory: np.ndarray, served: np.ndarray, norm
     return pois
 
 
-def _legend_handles(scene: Scene, trajectory: np.ndarray) -> list:
+def _legend_handles(scene: Scene, trajectory: np.ndarray, played: bool = True) -> list:
     present = set(_kinds(scene))
     handles: list = [Patch(facecolor=KIND_COLOURS[k], edgecolor="#333333", label=k)
                      for k in OBSTACLE_KINDS if k in present]
+    if not played:
+        handles.append(Line2D([], [], color=UNPLAYED_POI_COLOUR, marker="o", linestyle="", markersize=6,
+                              markeredgecolor="k", label=f"PoI ({scene.n_pois}, holding data)"))
     moved = trajectory.shape[0] > 1
     handles += [Line2D([], [], color=UV_COLOURS[uv % len(UV_COLOURS)], linewidth=2 if moved else 0,
                        marker="" if moved else "o", label=f"UV {uv}") for uv in range(trajectory.shape[1])]
@@ -179,15 +188,17 @@ def render_trajectory_png(scene: Scene, trajectory_m: np.ndarray, poi_collected_
     ``dataclasses.asdict`` of a finished episode) shown under the title.
     """
     trajectory, served = _checked(scene, trajectory_m, poi_collected_mbit)
+    played = trajectory.shape[0] > 1 or bool(served.any())
     figure = Figure(figsize=(16, 7.6), dpi=dpi)
     FigureCanvasAgg(figure)
     norm = Normalize(vmin=0.0, vmax=1.0)
-    _draw_3d(figure.add_subplot(1, 2, 1, projection="3d"), scene, trajectory, served, norm)
+    _draw_3d(figure.add_subplot(1, 2, 1, projection="3d"), scene, trajectory, served, norm, played)
     top = figure.add_subplot(1, 2, 2)
-    pois = _draw_top(top, scene, trajectory, served, norm)
-    colour_bar = figure.colorbar(pois, ax=top, fraction=0.04, pad=0.02)
-    colour_bar.set_label("fraction of PoI data collected")
-    top.legend(handles=_legend_handles(scene, trajectory), loc="upper left",
+    pois = _draw_top(top, scene, trajectory, served, norm, played)
+    if played:  # a scene alone has collected nothing: no scale of what was collected
+        colour_bar = figure.colorbar(pois, ax=top, fraction=0.04, pad=0.02)
+        colour_bar.set_label("fraction of PoI data collected")
+    top.legend(handles=_legend_handles(scene, trajectory, played), loc="upper left",
                bbox_to_anchor=(-0.32, 1.0), fontsize=9, framealpha=0.95)
     figure.suptitle(_title(scene, title, metrics), fontsize=13)
     figure.subplots_adjust(left=0.0, right=0.96, bottom=0.07, top=0.88, wspace=0.28)
