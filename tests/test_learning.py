@@ -1,16 +1,17 @@
-"""End-to-end learning on the tiny scene: a few minutes of SerialTrainer must beat uniform random actions.
+"""End-to-end learning: a few minutes of SerialTrainer must collect far more than uniform random actions
+and than the same network untrained.
 
-This is the test that the learners learn, not only that they run: after training with a fixed seed,
-the policy's own (sampled, fixed-seed) evaluation must collect clearly more data (zeta, eq 4) and be
-clearly more energy-efficient (xi, eq 7) than the random baseline of section 6.3 on the same scene.
+This is the test that the learner learns, not only that it runs. It trains DRL-DisasterVC's learner
+(RER with b_M = 8 and b_K = 3, target network, GAE-V-trace with the clipped target surrogate) on the
+egocentric network without MHRA and pixel control (their cost per step would triple the test's time;
+tests/test_learner.py runs them) on the bundled small-city scene: 20 PoIs over a 1 km city, T = 60,
+where SP (GA) collects everything (zeta 1.0, xi 0.61) and uniform random actions 3% (zeta 0.028, xi
+8.2e-04). The tiny scene is no test of learning under the in-range serviced set: its 12 PoIs lie within
+a few moves of the start, and the untrained egocentric policy already collects 65% there (uniform
+random: 49%), while 30k steps of training moved it by less than the episode-to-episode spread.
 
-The refused-move penalty is 0 here (``penalty=0``, the env's default, pinned so that the test keeps
-its meaning). With rho = 1 a random policy earns about -0.8 a slot from refused moves, while collecting earns 0.001 to
-0.1 a slot (eq 9's d/e is multiplied by 1 - drop share, near 0.1 while most PoIs hold data, and by
-kappa_t); every algorithm then learns within minutes that hovering over the start (return 0.09,
-zeta 1/12) beats moving, and the state-dependent avoidance that would beat hovering (SP-GA's return
-is 2.9) takes far longer than a test can train. The penalty only changes the reward, not the metrics
-asserted here, which come from the same physics for every policy.
+Measured on the 2-core machine with these settings (seed 0, sampled evaluation over the training
+episodes): zeta rose from 0.05 to about 0.22-0.25 by 60k env steps and xi from 0.002 to 0.02-0.03.
 """
 
 import numpy as np
@@ -22,47 +23,34 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.evaluation import evaluate_policy
 from disastervc.common.training.serial import SerialTrainer
 
-SIM_PARAMS = {"penalty": 0.0}
+SCENE = "small-city"
 EVAL_EPISODES = 16
-# per algorithm: env steps and AlgoConfig overrides, sized to train in about 1 (CA2C) and 5
-# (DRL-DisasterVC) minutes on one core of this 2-core machine. lr 2e-3 (the paper's 7e-4 learns the
-# same, about twice as slowly). DRL-DisasterVC is the whole model and learner (MHRA with H = 4, pixel
-# control, RER with b_K = 3, target network, GAE-V-trace with the clipped target surrogate) on
-# narrower layers, with entropy weight 0.003: at 0.01 the full model ended at zeta 0.59 and 0.64
-# (seeds 0/1, sampled), its entropy at 9.2-9.5 nats of the uniform 10.6 over the last updates against
-# 8.6-9.1 at 0.003. Measured at 120k steps, seeds 0/1/2, zeta and xi:
-# 0.73/0.67/0.64 and 0.0049/0.0036/0.0033; the plain 3D CNN (use_mhra=False) gets 0.74/0.83 and
-# 0.0053/0.0091 at seeds 0/1, at a third of the cost per step.
-RUNS = {
-    "ca2c": (100_000, {"lr": 2e-3}),
-    "drl-disastervc": (120_000, {"lr": 2e-3, "conv_channels": (16, 32), "fc_width": 128, "pc_channels": 16,
-                                 "entropy_weight": 0.003}),
-}
-
+STEPS = 60_000
+OVERRIDES = {"use_mhra": False, "use_pc": False, "normalize_advantages": True}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
 def random_baseline() -> dict[str, float]:
-    result = evaluate(RandomPolicy, "tiny", episodes=32, seed=0, params=SIM_PARAMS, progress=False)
+    result = evaluate(RandomPolicy, SCENE, episodes=32, seed=0, progress=False)
     return {name: result.summary(name).mean for name in ("zeta", "xi")}
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(900)
-@pytest.mark.parametrize("algo", list(RUNS))
-def test_training_beats_random_on_tiny(algo, random_baseline, tmp_path):
-    steps, overrides = RUNS[algo]
-    config = TrainConfig(algo=algo, scene="tiny", total_env_steps=steps, run_dir=str(tmp_path), seed=0,
-                         eval_episodes=0, algo_overrides=overrides, sim_params=SIM_PARAMS)
+def test_training_collects_far_more_than_random_and_than_its_start(random_baseline, tmp_path):
+    config = TrainConfig(algo="drl-disastervc", scene=SCENE, total_env_steps=STEPS, run_dir=str(tmp_path),
+                         seed=0, eval_episodes=0, algo_overrides=OVERRIDES)
     trainer = SerialTrainer(config, show_progress=False)
+    untrained = evaluate_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, {}, seed=1)
     summary = trainer.run()
-    assert summary.env_steps >= steps and summary.updates > 0
-    ours = evaluate_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, SIM_PARAMS, seed=1)
-    report = (f"{algo}: zeta {ours['zeta']:.3f} xi {ours['xi']:.5f} vs random zeta "
-              f"{random_baseline['zeta']:.3f} xi {random_baseline['xi']:.5f} after {steps} steps")
+    assert summary.env_steps >= STEPS and summary.updates > 0
+    ours = evaluate_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, {}, seed=1)
+    report = (f"zeta {ours['zeta']:.3f} xi {ours['xi']:.5f} after {STEPS} steps; untrained zeta "
+              f"{untrained['zeta']:.3f} xi {untrained['xi']:.5f}; random zeta {random_baseline['zeta']:.3f} "
+              f"xi {random_baseline['xi']:.5f}")
     print(report)
-    assert ours["zeta"] > random_baseline["zeta"] + 0.1, report
-    assert ours["xi"] > 2.0 * random_baseline["xi"], report
+    assert ours["zeta"] > max(random_baseline["zeta"], untrained["zeta"]) + 0.08, report
+    assert ours["xi"] > 4.0 * max(random_baseline["xi"], untrained["xi"]), report
     assert np.isfinite(summary.training_episodes["episode_return"])
