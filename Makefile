@@ -56,10 +56,11 @@ bench-quick: install bench-rllib-env
 run: install
 	$(BIN)/dvc-cluster up --actors 2 --scene city-earthquake --total-env-steps $(MAIN_STEPS) --run-dir runs/main --overwrite
 
-# A bounded fault-injection run: kill -9 an actor, the learner and the replay in turn while training.
+# A bounded fault-injection run: kill -9 an actor, the learner and the replay in turn while training, SIGTERM
+# the replay, then flood it with 100,000 batch requests from a second identity.
 chaos: install
-	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 40000 --run-dir runs/chaos --overwrite --eval-episodes 1 \
-		--warmup-s 15 --interval-s 15
+	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 80000 --run-dir runs/chaos --overwrite --eval-episodes 1 \
+		--warmup-s 15 --interval-s 15 --kill actor0 --kill learner --kill replay --kill replay:TERM --kill flood
 
 lint: install
 	$(BIN)/ruff check .

@@ -86,3 +86,23 @@ def test_an_interrupted_checkpoint_write_never_replaces_the_last_good_one(tmp_pa
     assert torch.equal(load_checkpoint(good)["value"], torch.ones(3))
     assert torch.equal(load_checkpoint(folder / "latest.pth")["value"], torch.ones(3))
     assert sorted(p.name for p in folder.iterdir()) == ["latest.pth", "update-000000010.pth"]
+
+
+@pytest.mark.slow
+def test_a_flood_of_batch_requests_leaves_the_learner_at_half_its_rate_or_more(tmp_path):
+    """`dvc-cluster chaos --kill flood`: 100,000 batch requests from a second identity that never reads
+    its replies; the real learner's update rate over the 5 s after stays within 50% of the 5 s before."""
+    run_dir = tmp_path / "run"
+    config = tmp_path / "chaos.toml"
+    config.write_text("[train]\nenvs_per_actor = 2\n")
+    result = subprocess.run(
+        [sys.executable, "-m", "disastervc.services.coordinator", "chaos", "--config", str(config),
+         "--scene", "tiny", "--total-env-steps", "15000", "--run-dir", str(run_dir), "--eval-episodes", "1",
+         "--warmup-s", "5", "--interval-s", "1", "--kill", "flood", "--quiet"],
+        capture_output=True, text=True, timeout=280)
+    assert result.returncode == 0, result.stderr[-3000:]
+    report = (run_dir / "chaos.md").read_text()
+    assert "| flood | 100,000 batch requests |" in report and "NOT RECOVERED" not in report, report
+    before, after = (float(rate) for rate in re.search(
+        r"flood: the learner made ([\d.]+) updates/s in the 5 s before it and ([\d.]+)", report).groups())
+    assert before > 0 and after >= 0.5 * before, report

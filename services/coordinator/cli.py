@@ -128,7 +128,8 @@ def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet
 @main.command()
 @cluster_options
 @click.option("--kill", "targets", multiple=True, default=DEFAULT_TARGETS, show_default=True,
-              help="Processes to kill -9, in order (repeatable).")
+              help="Faults in order (repeatable): a process name to kill -9, NAME:TERM to send it SIGTERM, or "
+                   "'flood' for 100,000 batch requests to the replay from a second identity that never reads.")
 @click.option("--warmup-s", type=click.FloatRange(min=0), default=20.0, show_default=True)
 @click.option("--interval-s", type=click.FloatRange(min=0), default=20.0, show_default=True)
 def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool, targets: tuple[str, ...],
