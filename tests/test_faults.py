@@ -49,20 +49,26 @@ def test_killed_processes_are_restarted_and_training_goes_on(tmp_path):
     assert summary["trajectory_batches_sent"] >= summary["trajectory_batches_received"] > 0
 
 
+def run_chaos(tmp_path, config_text: str, env_steps: int, *faults: str):
+    """``dvc-cluster chaos`` on the tiny scene with ``faults`` (its --kill, --warmup-s, ... flags); the
+    run directory and its chaos.md report, after checking that the run ended well."""
+    run_dir = tmp_path / "run"
+    config = tmp_path / "chaos.toml"
+    config.write_text(config_text)
+    result = subprocess.run(
+        [sys.executable, "-m", "disastervc.services.coordinator", "chaos", "--config", str(config),
+         "--scene", "tiny", "--total-env-steps", str(env_steps), "--run-dir", str(run_dir), "--eval-episodes", "1",
+         *faults, "--quiet"], capture_output=True, text=True, timeout=280)
+    assert result.returncode == 0, result.stderr[-3000:]
+    return run_dir, (run_dir / "chaos.md").read_text()
+
+
 @pytest.mark.slow
 def test_a_replay_stopped_by_sigterm_is_restarted_and_training_goes_on(tmp_path):
     """A service exits 0 on SIGTERM; one stopped by someone else while the run goes on is restarted
     like a crashed one, and the learner's updates go on past those made before."""
-    run_dir = tmp_path / "run"
-    config = tmp_path / "chaos.toml"
-    config.write_text("[train]\nenvs_per_actor = 2\n[cluster]\nrestart_backoff_s = 0.5\n")
-    result = subprocess.run(
-        [sys.executable, "-m", "disastervc.services.coordinator", "chaos", "--config", str(config),
-         "--scene", "tiny", "--total-env-steps", "5000", "--run-dir", str(run_dir), "--eval-episodes", "1",
-         "--kill", "replay:TERM", "--warmup-s", "12", "--interval-s", "3", "--quiet"],
-        capture_output=True, text=True, timeout=280)
-    assert result.returncode == 0, result.stderr[-3000:]
-    report = (run_dir / "chaos.md").read_text()
+    run_dir, report = run_chaos(tmp_path, "[train]\nenvs_per_actor = 2\n[cluster]\nrestart_backoff_s = 0.5\n",
+                                5000, "--kill", "replay:TERM", "--warmup-s", "12", "--interval-s", "3")
     assert "| replay | SIGTERM |" in report and "NOT RECOVERED" not in report, report
     summary = json.loads((run_dir / "summary.json").read_text())
     assert summary["restarts"]["replay"] >= 1 and summary["failed"] == []
@@ -92,16 +98,8 @@ def test_an_interrupted_checkpoint_write_never_replaces_the_last_good_one(tmp_pa
 def test_a_flood_of_batch_requests_leaves_the_learner_at_half_its_rate_or_more(tmp_path):
     """`dvc-cluster chaos --kill flood`: 100,000 batch requests from a second identity that never reads
     its replies; the real learner's update rate over the 5 s after stays within 50% of the 5 s before."""
-    run_dir = tmp_path / "run"
-    config = tmp_path / "chaos.toml"
-    config.write_text("[train]\nenvs_per_actor = 2\n")
-    result = subprocess.run(
-        [sys.executable, "-m", "disastervc.services.coordinator", "chaos", "--config", str(config),
-         "--scene", "tiny", "--total-env-steps", "15000", "--run-dir", str(run_dir), "--eval-episodes", "1",
-         "--warmup-s", "5", "--interval-s", "1", "--kill", "flood", "--quiet"],
-        capture_output=True, text=True, timeout=280)
-    assert result.returncode == 0, result.stderr[-3000:]
-    report = (run_dir / "chaos.md").read_text()
+    _, report = run_chaos(tmp_path, "[train]\nenvs_per_actor = 2\n", 15000, "--kill", "flood", "--warmup-s", "5",
+                          "--interval-s", "1")
     assert "| flood | 100,000 batch requests |" in report and "NOT RECOVERED" not in report, report
     before, after = (float(rate) for rate in re.search(
         r"flood: the learner made ([\d.]+) updates/s in the 5 s before it and ([\d.]+)", report).groups())
