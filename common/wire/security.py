@@ -141,13 +141,18 @@ def _read_public(path: Path) -> bytes:
     return _load_certificate(path)[0]
 
 
-def _read_secret(path: Path) -> bytes:
+def _check_private_file(path: Path, what: str, missing: str) -> None:
+    """CurveKeysError unless ``path`` (a ``what``) exists and only its owner may read it (0600)."""
     if not path.is_file():
-        raise CurveKeysError(f"missing CURVE secret key file {path}: {KEYS_HINT}")
+        raise CurveKeysError(f"missing {what} {path}{missing}")
     mode = stat.S_IMODE(path.stat().st_mode)
     if mode & 0o077:
-        raise CurveKeysError(f"CURVE secret key file {path} is accessible by group or others (mode {mode:04o}); "
+        raise CurveKeysError(f"{what} {path} is accessible by group or others (mode {mode:04o}); "
                              f"it must be 0600: chmod 600 {path}")
+
+
+def _read_secret(path: Path) -> bytes:
+    _check_private_file(path, "CURVE secret key file", f": {KEYS_HINT}")
     secret = _load_certificate(path)[1]
     if secret is None:
         raise CurveKeysError(f"CURVE secret key file {path} holds no secret-key line")
@@ -465,12 +470,7 @@ def read_signing_key(path: str | Path) -> Signer:
     """The Signer of the key file ``path``; CurveKeysError naming the file if it is missing, readable by
     group or others, or shorter than 16 bytes."""
     path = Path(path)
-    if not path.is_file():
-        raise CurveKeysError(f"missing weights signing key file {path} (cluster.weights_key_file)")
-    mode = stat.S_IMODE(path.stat().st_mode)
-    if mode & 0o077:
-        raise CurveKeysError(f"weights signing key file {path} is accessible by group or others (mode {mode:04o}); "
-                             f"it must be 0600: chmod 600 {path}")
+    _check_private_file(path, "weights signing key file", " (cluster.weights_key_file)")
     try:
         return Signer(path.read_bytes())
     except ValueError as exc:
