@@ -108,7 +108,9 @@ def test_a_signal_checkpoints_evaluates_and_writes_the_summary(tmp_path: Path, n
 def test_a_second_signal_stops_at_once_without_the_evaluation(tmp_path: Path):
     run_dir = tmp_path / "run"
     seen: list[str] = []
-    with subprocess.Popen([sys.executable, "-m", "disastervc.services.trainer.cli", *TINY, "--eval-episodes", "20",
+    # 2,000 evaluation episodes take seconds: the second signal lands during the evaluation even on an idle
+    # machine (with 20, the whole stop could end first, and the second SIGINT then met the default handler)
+    with subprocess.Popen([sys.executable, "-m", "disastervc.services.trainer.cli", *TINY, "--eval-episodes", "2000",
                            "--total-env-steps", "100000000", "--run-dir", str(run_dir)],
                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as process:
         reader = threading.Thread(target=lambda: seen.extend(iter(lambda: process.stderr.read(1), "")), daemon=True)
