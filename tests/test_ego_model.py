@@ -56,9 +56,7 @@ def test_the_local_view_marks_the_uv_at_its_centre_and_the_other_uv_where_it_is(
     envs.reset(seed=0)
     core = envs.core
     core.uv_position_m[0] = [[410.0, 410.0, 30.0], [450.0, 390.0, 70.0]]  # 2 cubes along x, 1 back along y
-    core.observation.forget()
     obs = np.zeros((1, *envs.obs_shape), np.float32)
-    core.write_observation(np.zeros((envs.n_envs, *envs.obs_shape), np.float32))
     core.observation.write_dense(obs, core.uv_position_m[:1], np.ones((1, 2)), core.poi_remaining_mbit[:1])
     local, _ = policy.model._views(torch.from_numpy(obs))
     z_cubes, r = envs.obs_shape[1], config.ego_radius_cubes

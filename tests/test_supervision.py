@@ -47,6 +47,17 @@ def alive(pid: int) -> bool:
     return state != "Z"
 
 
+def reap(process: subprocess.Popen, pids: list[int]) -> None:
+    """Kill ``process`` if it still runs and wait for it, then kill the ``pids`` still alive (left over
+    only where a test failed)."""
+    if process.poll() is None:
+        process.kill()
+    process.communicate(timeout=30)
+    for pid in pids:
+        if alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
 def wait_for(predicate, seconds: float) -> bool:
     deadline = time.monotonic() + seconds
     while time.monotonic() < deadline:
@@ -73,12 +84,7 @@ def coordinator(tmp_path: Path):
         assert all(alive(pid) for pid in children)
         yield process, children
     finally:
-        if process.poll() is None:
-            process.kill()
-        process.communicate(timeout=30)
-        for pid in children:  # left over only where the test failed
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        reap(process, children)
 
 
 def test_children_die_when_the_coordinator_is_killed(coordinator):
@@ -162,12 +168,7 @@ def test_kill_9_of_a_training_coordinator_leaves_no_service_running(tmp_path: Pa
         coordinator.wait(timeout=30)
         assert wait_for(lambda: not any(alive(pid) for pid in services), 30), "services outlived the coordinator"
     finally:
-        if coordinator.poll() is None:
-            coordinator.kill()
-            coordinator.wait(timeout=30)
-        for pid in services:  # left over only where the test failed
-            if alive(pid):
-                os.kill(pid, signal.SIGKILL)
+        reap(coordinator, services)
 
 
 def scrape(**counters: float) -> dict:

@@ -100,7 +100,7 @@ class Learner:
         self.n_uvs = int(n_uvs)
         self.action_dims = tuple(int(v) for v in action_dims)
         self.device = torch.device(device)
-        self.layout = ActionLayout(self.action_dims, config.per_move_policy)  # type: ignore[arg-type]
+        self.layout = ActionLayout(self.action_dims, config.per_move_policy)
         self.model: DisasterVCNet | EgoNet = build_model(self.obs_shape, self.n_uvs, self.action_dims, config)
         self.model.to(self.device)
         self.target_model: DisasterVCNet | EgoNet | None = None
@@ -149,7 +149,7 @@ class Learner:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
         self.model.train()
         prepared = self.model.prepare(obs_flat)  # once for the online and the target network
-        online = self.model(obs_flat, compute_pc=False, prepared=prepared)  # type: ignore[arg-type]
+        online = self.model(obs_flat, compute_pc=False, prepared=prepared)
         target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online, prepared)
         logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
         values = online.value.reshape(T + 1, B)

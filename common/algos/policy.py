@@ -24,7 +24,7 @@ class ActorPolicy:
         self.action_dims = tuple(int(v) for v in action_dims)
         self.config = config
         self.device = torch.device(device)
-        self.layout = ActionLayout(self.action_dims, config.per_move_policy)  # type: ignore[arg-type]
+        self.layout = ActionLayout(self.action_dims, config.per_move_policy)
         self.model = build_model(self.obs_shape, self.n_uvs, self.action_dims, config).to(self.device).eval()
         self.model.requires_grad_(False)
         self.version = 0

@@ -139,6 +139,9 @@ class EgoNet(nn.Module):
 
     per_move_policy = True
     """Logits score move-table rows (B, U, A), not the three components side by side."""
+    move_mask: torch.Tensor
+    uv_one_hot: torch.Tensor
+    return_scale: torch.Tensor
 
     def __init__(self, obs_shape: Sequence[int], n_uvs: int, action_dims: Sequence[int],
                  config: AlgoConfig) -> None:

@@ -140,16 +140,16 @@ class BatchedDisasterSim:
         self._episode_length += 1
         done = slot.terminated | slot.truncated
         finished: list[FinishedEpisode] = []
-        info = BatchStepInfo(reward_efficiency=slot.reward_efficiency, reward_penalty=slot.reward_penalty,
-                             slot=self._core.slot, finished=finished, final_data_distance_m=final_distance)
-        if slot.truncated.any():
-            info.truncated_rows, info.truncated_obs = self._final_observations(slot.truncated)
+        truncated_rows, truncated_obs = self._final_observations(slot.truncated) if slot.truncated.any() else (
+            np.zeros(0, dtype=np.int64), None)  # before the reset below overwrites those states
         if done.any():
-            finished.extend(self._finished_episodes(done, self._core.metrics(), slot.terminated))
+            finished = self._finished_episodes(done, self._core.metrics(), slot.terminated)
             self._core.reset(done)
             self._episode_return[done] = 0.0
             self._episode_length[done] = 0
-        info.slot = self._core.slot.copy()
+        info = BatchStepInfo(reward_efficiency=slot.reward_efficiency, reward_penalty=slot.reward_penalty,
+                             slot=self._core.slot.copy(), finished=finished, truncated_rows=truncated_rows,
+                             final_data_distance_m=final_distance, truncated_obs=truncated_obs)
         return self._observe(), slot.reward, slot.terminated, slot.truncated, info
 
     def sample_actions(self) -> np.ndarray:

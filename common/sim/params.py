@@ -7,6 +7,7 @@ Every field can be set by a scene file's ``params`` object and by a keyword argu
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from dataclasses import dataclass, fields
 from typing import Any
@@ -76,8 +77,8 @@ class SimParams:
     penalty: float = 0.0
     """rho_t of eq 9 per event: a UV whose move was refused (obstacle or workzone edge), or a UV
     that runs out of energy (once). Default 0, measured under the first reading of the serviced set
-    (every UV servicing PoIs out of range, so dropping most of what it moved): since dropped data stays at the PoI, the
-    collection term earns only 0.001-0.1 a slot (it is multiplied by 1 - drop share, near 0.1 while
+    (every UV servicing PoIs out of range, so dropping most of what it moved): since dropped data stays
+    at the PoI, the collection term earns only 0.001-0.1 a slot (it is multiplied by 1 - drop share, near 0.1 while
     most PoIs hold data), and with any penalty from 0.02 up every learner we trained on the tiny scene
     settled on hovering at the start instead of learning to avoid walls. A refused move still costs
     its slot (the UV stays put). Set e.g. ``penalty=1.0`` for the strict form of eq 9."""
@@ -122,9 +123,10 @@ class SimParams:
                 f"params.l_max_m = {self.l_max_m} m takes {self.l_max_m / self.speed_mps:.1f} s at "
                 f"speed_mps = {self.speed_mps}, longer than the slot tau_s = {self.tau_s} s")
 
-    @property
+    @functools.cached_property
     def resolved_service_radius_m(self) -> float:
-        """The serviced-set radius in force: ``service_radius_m``, or the LoS range at snr0 if None."""
+        """The serviced-set radius in force: ``service_radius_m``, or the LoS range at snr0 if None.
+        Cached: every env step asks (the params are frozen, so it cannot go stale)."""
         return los_range_at_snr0_m(self) if self.service_radius_m is None else float(self.service_radius_m)
 
     def resolved_dict(self) -> dict[str, Any]:

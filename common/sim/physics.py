@@ -235,8 +235,8 @@ def collect_one_uv(uv_position_m: np.ndarray, collect_s: np.ndarray, active: np.
     The UV serves its ``n_serviced`` nearest PoIs that still hold data and lie within the serviced-set
     radius (``params.resolved_service_radius_m``, by default the LoS range at snr0; fewer if fewer
     qualify), each for collect_s / count seconds, count being that set's actual size. A PoI beyond the
-    radius is neither collected nor dropped. A link at or above snr0 delivers min(remaining, rate * share); a link
-    below it delivers nothing, and that same amount is counted as dropped (d_{t-} of eq 3, summed by
+    radius is neither collected nor dropped. A link at or above snr0 delivers min(remaining, rate *
+    share); a link below it delivers nothing, and that same amount is counted as dropped (d_{t-} of eq 3, summed by
     eq 5) but stays at the PoI: a failed upload loses the transmission, not the PoI's data, which a
     later, better link can still collect. (Were dropped data removed, Table 1's zeta = 0.921 with
     sigma = 0.108 would mean collected + dropped = 1.03 of all data.) So a PoI only ever gives what
