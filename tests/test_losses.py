@@ -249,3 +249,23 @@ def test_a_linear_lr_schedule_falls_to_five_percent_and_the_learner_applies_it()
     assert [group["lr"] for group in learner.optimizer.param_groups] == pytest.approx([5.25e-4])
     with pytest.raises(ValueError, match="lr_schedule must be one of"):
         make_algo_config("drl-disastervc", lr_schedule="cosine")
+
+
+def test_an_entropy_schedule_falls_linearly_and_the_learner_applies_it():
+    from disastervc.common.algos.learner import Learner
+
+    constant = make_algo_config("drl-disastervc", entropy_weight=0.03)
+    falling = make_algo_config("drl-disastervc", entropy_weight=0.03, entropy_final_weight=0.001)
+    assert [constant.entropy_weight_at(p) for p in (0.0, 0.5, 2.0)] == [0.03] * 3
+    assert [falling.entropy_weight_at(p) for p in (-1.0, 0.0, 0.5, 1.0, 3.0)] == pytest.approx(
+        [0.03, 0.03, 0.0155, 0.001, 0.001])
+    learner = Learner(make_algo_config("drl-disastervc", entropy_weight=0.03, entropy_final_weight=0.001,
+                                       ego_channels=(4, 4), fc_width=16, use_pc=False), (2, 5, 15, 15), 2, (5, 8, 5))
+    assert learner.entropy_weight == pytest.approx(0.03)
+    learner.set_progress(0.5)
+    assert learner.entropy_weight == pytest.approx(0.0155)
+    terms = LossTerms(torch.tensor(0.0), torch.tensor(0.0), torch.tensor(2.0), torch.tensor(0.0))
+    assert float(total_loss(terms, falling, learner.entropy_weight)) == pytest.approx(-0.031)
+    assert float(total_loss(terms, falling)) == pytest.approx(-0.06)
+    with pytest.raises(ValueError, match="entropy_final_weight must be a finite number >= 0"):
+        make_algo_config("drl-disastervc", entropy_final_weight=-0.1)

@@ -86,6 +86,10 @@ class AlgoConfig:
     """Weight of eq 13 in the total loss. Ours (IMPALA's 0.5)."""
     entropy_weight: float = 0.01
     """Weight of the entropy bonus of eq 14 (subtracted). Ours (IMPALA's range)."""
+    entropy_final_weight: float | None = None
+    """Beyond the paper: None (default) keeps ``entropy_weight`` for the whole run; a number makes the
+    weight fall linearly with the run's progress (as ``lr_schedule``'s) from ``entropy_weight`` at the
+    start to this at the end: explore widely early, let the policy settle late."""
     pc_loss_weight: float = 0.05
     """Weight of the pixel-control loss of eq 16. Ours (UNREAL used 0.01 to 0.1)."""
     pc_gamma: float = 0.9
@@ -172,9 +176,11 @@ class AlgoConfig:
             raise ValueError(f"epsilon must be < 1 so that 1 - epsilon > 0, got {self.epsilon}")
         weights = {"value_loss_weight": self.value_loss_weight, "entropy_weight": self.entropy_weight,
                    "pc_loss_weight": self.pc_loss_weight, "shaping_weight": self.shaping_weight}
+        if self.entropy_final_weight is not None:
+            weights["entropy_final_weight"] = self.entropy_final_weight
         for key, value in weights.items():
-            if not (value >= 0 and math.isfinite(value)):
-                raise ValueError(f"{key} must be a finite number >= 0, got {value}")
+            if not (isinstance(value, (int, float)) and value >= 0 and math.isfinite(value)):
+                raise ValueError(f"{key} must be a finite number >= 0, got {value!r}")
         counts = {"unroll_length": self.unroll_length, "batch_size": self.batch_size, "b_M": self.b_M,
                   "b_K": self.b_K, "heads": self.heads, "attention_head_dim": self.attention_head_dim,
                   "pc_n_step": self.pc_n_step, "t_tar": self.t_tar, "t_sync": self.t_sync,
@@ -205,6 +211,14 @@ class AlgoConfig:
             return self.lr
         done = min(max(progress, 0.0), 1.0)
         return self.lr * (1.0 - (1.0 - LINEAR_LR_FINAL_FRACTION) * done)
+
+    def entropy_weight_at(self, progress: float) -> float:
+        """The entropy weight at ``progress`` (0 = start, 1 = the budget; clamped): ``entropy_weight``
+        throughout, or linear to ``entropy_final_weight`` where that is set."""
+        if self.entropy_final_weight is None:
+            return self.entropy_weight
+        done = min(max(progress, 0.0), 1.0)
+        return self.entropy_weight + (self.entropy_final_weight - self.entropy_weight) * done
 
     @property
     def per_move_policy(self) -> bool:

@@ -114,6 +114,8 @@ class Learner:
         self.weight_version = 0
         self.target_synced_at = 0
         self.published_at = 0
+        self.entropy_weight = config.entropy_weight_at(0.0)
+        """The entropy weight now (``entropy_final_weight``'s schedule; set by :meth:`set_progress`)."""
 
     # -- Algorithm 2, lines 6-15 -------------------------------------------------------------------------
     def update(self, batch: TrajectoryBatch, first_use: bool = True) -> LearnerStats:
@@ -128,7 +130,7 @@ class Learner:
         data = {name: _tensor(array).to(self.device) for name, array in batch.arrays().items()}
         T, B = batch.unroll_length, batch.n_sequences
         loss_terms, terms = self._losses(data, T, B, first_use)
-        total = losses.total_loss(loss_terms, self.config)
+        total = losses.total_loss(loss_terms, self.config, self.entropy_weight)
         grad_norm = self._step(total)
         if not np.isfinite(grad_norm):  # one bad batch must not make every parameter NaN
             self.skipped_updates += 1
@@ -204,7 +206,9 @@ class Learner:
         return float(grad_norm)
 
     def set_progress(self, progress: float) -> None:
-        """Set the optimizer's learning rate for the run's ``progress`` (0..1) by ``lr_schedule``."""
+        """Set the optimizer's learning rate for the run's ``progress`` (0..1) by ``lr_schedule``, and the
+        entropy weight by ``entropy_final_weight``."""
+        self.entropy_weight = self.config.entropy_weight_at(progress)
         lr = self.config.lr_at(progress)
         for group in self.optimizer.param_groups:
             group["lr"] = lr

@@ -86,7 +86,9 @@ class LossTerms(NamedTuple):
     pixel_control: torch.Tensor
 
 
-def total_loss(terms: LossTerms, config: AlgoConfig) -> torch.Tensor:
-    """Algorithm 2 line 8: L_policy + w_v L_value - w_e L_entropy + w_pc L_pixel."""
-    return (terms.policy + config.value_loss_weight * terms.value - config.entropy_weight * terms.entropy
+def total_loss(terms: LossTerms, config: AlgoConfig, entropy_weight: float | None = None) -> torch.Tensor:
+    """Algorithm 2 line 8: L_policy + w_v L_value - w_e L_entropy + w_pc L_pixel; w_e is
+    ``config.entropy_weight`` unless ``entropy_weight`` (the schedule's value now) is given."""
+    w_e = config.entropy_weight if entropy_weight is None else entropy_weight
+    return (terms.policy + config.value_loss_weight * terms.value - w_e * terms.entropy
             + config.pc_loss_weight * terms.pixel_control)
