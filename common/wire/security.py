@@ -81,14 +81,21 @@ class CurveKeysError(ValueError):
 
 
 class _CurveSettings(Protocol):
-    """The [cluster] fields this module reads (ClusterConfig has them)."""
+    """The [cluster] fields this module reads (ClusterConfig has them), read-only as in the frozen
+    ClusterConfig."""
 
-    curve: str
-    keys_dir: str | None
-    insecure_allow_plaintext: bool
-    trajectories: str
-    batches: str
-    weights: str
+    @property
+    def curve(self) -> str: ...
+    @property
+    def keys_dir(self) -> str | None: ...
+    @property
+    def insecure_allow_plaintext(self) -> bool: ...
+    @property
+    def trajectories(self) -> str: ...
+    @property
+    def batches(self) -> str: ...
+    @property
+    def weights(self) -> str: ...
 
 
 @dataclass(frozen=True)
