@@ -19,13 +19,14 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from socketserver import ThreadingMixIn
-from typing import Literal, cast
+from typing import Any, Generic, Literal, TypeVar, cast, overload
 from wsgiref.simple_server import WSGIRequestHandler, WSGIServer, make_server
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, ProcessCollector, make_wsgi_app
 
 MetricKind = Literal["counter", "gauge", "histogram"]
 Metric = Counter | Gauge | Histogram
+MetricT = TypeVar("MetricT", Counter, Gauge, Histogram)
 
 _NAME = re.compile(r"^dvc_[a-z][a-z0-9_]*[a-z0-9]$")
 _LABEL = re.compile(r"^[a-zA-Z_][a-zA-Z0-9_]*$")
@@ -37,8 +38,9 @@ _NON_BASE_UNITS = frozenset({
 
 
 @dataclass(frozen=True)
-class MetricSpec:
-    """One catalogue entry: what the metric is, for :meth:`MetricsRegistry.create`."""
+class MetricSpec(Generic[MetricT]):
+    """One catalogue entry: what the metric is, for :meth:`MetricsRegistry.create`, which returns a
+    ``MetricT`` (a ``MetricSpec[Counter]`` gives a Counter)."""
 
     name: str
     kind: MetricKind
@@ -47,8 +49,18 @@ class MetricSpec:
     buckets: tuple[float, ...] | None = None
 
 
+@overload
+def _spec(name: str, kind: Literal["counter"], doc: str, labels: tuple[str, ...] = (),
+          buckets: None = None) -> MetricSpec[Counter]: ...
+@overload
+def _spec(name: str, kind: Literal["gauge"], doc: str, labels: tuple[str, ...] = (),
+          buckets: None = None) -> MetricSpec[Gauge]: ...
+@overload
+def _spec(name: str, kind: Literal["histogram"], doc: str, labels: tuple[str, ...] = (),
+          buckets: tuple[float, ...] | None = None) -> MetricSpec[Histogram]: ...
 def _spec(name: str, kind: MetricKind, doc: str, labels: tuple[str, ...] = (),
-          buckets: tuple[float, ...] | None = None) -> MetricSpec:
+          buckets: tuple[float, ...] | None = None) -> MetricSpec[Any]:
+    """A catalogue entry whose type says which metric :meth:`MetricsRegistry.create` returns for it."""
     return MetricSpec(name, kind, doc, labels, buckets)
 
 
@@ -91,7 +103,7 @@ PROCESS_RESTARTS = _spec("dvc_process_restarts_total", "counter", "Processes the
                          ("service",))
 PEERS_EXPIRED = _spec("dvc_peer_expired_total", "counter", "Peers declared dead by the heartbeat.", ("peer",))
 
-CATALOGUE: dict[str, MetricSpec] = {
+CATALOGUE: dict[str, MetricSpec[Any]] = {
     spec.name: spec for spec in (
         ENV_STEPS, EPISODES, EPISODE_ZETA, EPISODE_SIGMA, EPISODE_KAPPA, EPISODE_XI, TRAJECTORIES_SENT,
         TRAJECTORIES_RECEIVED, TRAJECTORIES_REJECTED, TRAJECTORIES_DROPPED, MESSAGES_REJECTED, REPLAY_STORED,
@@ -125,41 +137,40 @@ class MetricsRegistry:
             raise ValueError(f"service name {service!r} must be a valid label value like 'learner'")
         self.service = service
         self.registry = CollectorRegistry(auto_describe=True)
-        self._metrics: dict[str, tuple[MetricSpec, Metric]] = {}
+        self._metrics: dict[str, tuple[MetricSpec[Any], Metric]] = {}
         self._server: WSGIServer | None = None
         self._thread: threading.Thread | None = None
         if process_metrics:  # process_cpu_seconds_total, process_resident_memory_bytes, ... (Linux)
             ProcessCollector(registry=self.registry)
 
     def counter(self, name: str, doc: str, labels: Sequence[str] = ()) -> Counter:
-        return cast(Counter, self.create(MetricSpec(name, "counter", doc, tuple(labels))))
+        return self.create(MetricSpec[Counter](name, "counter", doc, tuple(labels)))
 
     def gauge(self, name: str, doc: str, labels: Sequence[str] = ()) -> Gauge:
-        return cast(Gauge, self.create(MetricSpec(name, "gauge", doc, tuple(labels))))
+        return self.create(MetricSpec[Gauge](name, "gauge", doc, tuple(labels)))
 
     def histogram(self, name: str, doc: str, labels: Sequence[str] = (),
                   buckets: Sequence[float] | None = None) -> Histogram:
         bucket_bounds = tuple(buckets) if buckets is not None else None
-        spec = MetricSpec(name, "histogram", doc, tuple(labels), bucket_bounds)
-        return cast(Histogram, self.create(spec))
+        return self.create(MetricSpec[Histogram](name, "histogram", doc, tuple(labels), bucket_bounds))
 
-    def create(self, spec: MetricSpec) -> Metric:
+    def create(self, spec: MetricSpec[MetricT]) -> MetricT:
         """The metric for ``spec`` (e.g. a catalogue constant), created on first use."""
         existing = self._metrics.get(spec.name)
         if existing is not None:
             if (existing[0].kind, existing[0].labels) != (spec.kind, spec.labels):
                 raise ValueError(f"metric {spec.name!r} already exists as a {existing[0].kind} "
                                  f"with labels {existing[0].labels}")
-            return existing[1]
+            return cast(MetricT, existing[1])  # same name and kind: the metric built for this spec
         check_metric_name(spec.name, spec.kind)
         for label in spec.labels:
             if not _LABEL.match(label) or label.startswith("__"):
                 raise ValueError(f"label name {label!r} of {spec.name!r} is not a valid Prometheus label")
         metric = self._build(spec)
         self._metrics[spec.name] = (spec, metric)
-        return metric
+        return cast(MetricT, metric)  # _build makes the class spec.kind names, which MetricT is
 
-    def _build(self, spec: MetricSpec) -> Metric:
+    def _build(self, spec: MetricSpec[Any]) -> Metric:
         if spec.kind == "counter":
             # prometheus_client strips a trailing _total and adds it back on exposition: exactly once
             return Counter(spec.name, spec.doc, spec.labels, registry=self.registry)
