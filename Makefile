@@ -65,8 +65,10 @@ chaos: install
 lint: install
 	$(BIN)/ruff check .
 
+# tools/typecheck.py: mypy with pyproject.toml's options over every module under its installed name
+# (common/ as disastervc.common, ...), so imports between our modules are checked, not taken as Any.
 typecheck: install
-	$(BIN)/mypy common services disastervc
+	$(BIN)/python tools/typecheck.py tools
 
 clean:
 	rm -rf $(VENV) $(RLLIB_VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
