@@ -24,6 +24,7 @@ from disastervc.common.wire.security import (
 )
 from disastervc.services.coordinator.chaos import DEFAULT_TARGETS, FaultInjector, chaos_report
 from disastervc.services.coordinator.cluster import ClusterRun, RunResult, loopback_endpoints
+from disastervc.services.coordinator.orphans import COORDINATOR, check_coordinator_kill, up_arguments
 from disastervc.services.options import EVAL_EPISODES_HELP, version_option
 from disastervc.services.runtime import StopSignal, load_settings
 
@@ -128,14 +129,20 @@ def up(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet
 @main.command()
 @cluster_options
 @click.option("--kill", "targets", multiple=True, default=DEFAULT_TARGETS, show_default=True,
-              help="Faults in order (repeatable): a process name to kill -9, NAME:TERM to send it SIGTERM, or "
-                   "'flood' for 100,000 batch requests to the replay from a second identity that never reads.")
+              help="Faults in order (repeatable): a process name to kill -9, NAME:TERM to send it SIGTERM, "
+                   "'flood' for 100,000 batch requests to the replay from a second identity that never reads, or "
+                   "'coordinator' (alone) to kill -9 the coordinator and check that no service outlives it.")
 @click.option("--warmup-s", type=click.FloatRange(min=0), default=20.0, show_default=True)
 @click.option("--interval-s", type=click.FloatRange(min=0), default=20.0, show_default=True)
 def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool, targets: tuple[str, ...],
           warmup_s: float, interval_s: float, **flags: Any) -> None:
     """A bounded fault-injection run: train while killing processes; print what was injected, what
-    recovered and what was lost."""
+    recovered and what was lost. ``--kill coordinator`` (alone, with --run-dir) instead runs
+    ``dvc-cluster up`` with these options as a child, kill -9s it once it trains and checks that every
+    service is gone within 10 s."""
+    if COORDINATOR in targets:
+        check_orphans(targets, flags, warmup_s)
+        return
     run = prepare_run(config_file, metrics_port, fixed_endpoints, quiet, flags)
     injector = FaultInjector(run.run_dir, targets=targets, warmup_s=warmup_s, interval_s=interval_s)
     injector.start()
@@ -145,6 +152,25 @@ def chaos(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, qu
     (result.run_dir / "chaos.md").write_text(report + "\n")
     click.echo(report)
     report_and_exit(result)
+
+
+def check_orphans(targets: tuple[str, ...], flags: dict[str, Any], warmup_s: float) -> None:
+    """``--kill coordinator``: see :mod:`~disastervc.services.coordinator.orphans`; exit 1 if a service
+    outlived the coordinator."""
+    if targets != (COORDINATOR,):
+        raise click.UsageError(f"--kill {COORDINATOR} kills the whole run, so it must be the only --kill "
+                               f"(got {', '.join(targets)}); run the other faults in a chaos run of their own")
+    if not flags.get("run_dir"):
+        raise click.UsageError(f"--kill {COORDINATOR} needs --run-dir (the check reads RUN_DIR/processes.json)")
+    run_dir = Path(flags["run_dir"])
+    try:
+        check = check_coordinator_kill(up_arguments(sys.argv[2:]), run_dir, warmup_s)
+    except RuntimeError as exc:
+        raise click.ClickException(str(exc)) from None
+    report = check.report()
+    (run_dir / "chaos.md").write_text(report + "\n")
+    click.echo(report)
+    sys.exit(1 if check.survivors else 0)
 
 
 @main.command("keys")
