@@ -46,6 +46,7 @@ class DisasterVCNet(nn.Module):
 
     per_move_policy = False
     """Logits are the three components side by side (B, U, sum(action_dims))."""
+    return_scale: torch.Tensor
 
     def __init__(self, obs_shape: Sequence[int], n_uvs: int, action_dims: Sequence[int],
                  config: AlgoConfig) -> None:
