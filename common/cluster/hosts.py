@@ -133,7 +133,9 @@ def scrape_address(cluster: ClusterConfig, host: HostConfig) -> str:
 def process_cluster(cluster: ClusterConfig, host: HostConfig) -> ClusterConfig:
     """The [cluster] settings a process on ``host`` runs with: the multi-host endpoints, its /metrics
     interface, and no hosts (a service knows only its endpoints). Validated like any ClusterConfig."""
-    return replace(cluster, hosts=(), metrics_host=metrics_bind_of(cluster, host), **host_endpoints(cluster))
+    endpoints = host_endpoints(cluster)
+    return replace(cluster, hosts=(), metrics_host=metrics_bind_of(cluster, host),
+                   trajectories=endpoints["trajectories"], batches=endpoints["batches"], weights=endpoints["weights"])
 
 
 def first_metrics_port(cluster: ClusterConfig) -> int:
