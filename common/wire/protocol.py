@@ -166,7 +166,7 @@ def decode(frames: Sequence[Any], expect: MessageSchema | Mapping[str, MessageSc
     views = _frame_views(frames)
     given_limits = limits
     first_schema = expect if isinstance(expect, MessageSchema) else None
-    limits = limits or (first_schema.limits if first_schema else _widest_limits(expect))
+    limits = limits or (expect.limits if isinstance(expect, MessageSchema) else _widest_limits(expect))
     total_bytes = sum(view.nbytes for view in views)
     _check_size(total_bytes, limits)
     if signer is not None:
