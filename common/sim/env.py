@@ -124,6 +124,8 @@ class DisasterSimEnv(gym.Env):
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}
+    observation_space: spaces.Box
+    action_space: spaces.MultiDiscrete
 
     def __init__(self, scene: str | Path | Scene = DEFAULT_SCENE, render_mode: str | None = None,
                  **params: Any) -> None:
