@@ -74,7 +74,7 @@ class RolloutWorker:
             obs_buffer[t + 1] = obs
             self._actions[t] = actions
             self._rewards[t] = rewards
-            if info.truncated_rows.size:  # bootstrap where the T slots ran out (not part of the state)
+            if info.truncated_obs is not None:  # bootstrap where the T slots ran out (not part of the state)
                 started = time.perf_counter()
                 bootstrap = self.policy.value_in_reward_units(info.truncated_obs)
                 self._rewards[t, info.truncated_rows] += self.policy.config.gamma * bootstrap
