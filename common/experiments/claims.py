@@ -90,7 +90,7 @@ class _Tally:
 
 
 def _grid_text(result: ExperimentResult, variable: str) -> str:
-    values = sorted({row.setting.get(variable) for row in result.rows if variable in row.setting})
+    values = sorted({row.setting[variable] for row in result.rows if variable in row.setting})
     return ", ".join(f"{v:g}" for v in values) or "none"
 
 
