@@ -223,7 +223,7 @@ class LearnerService:
             batch_id = message.meta.get("batch_id")  # required in a batch_repeat, optional in a batch
             self.bounds.check_actor_id(message.meta.get("actor_id"))  # a label: from a bounded set
             if message.kind == "batch_repeat":
-                batch = self.held.get(message.sender, batch_id)
+                batch = self.held.get(message.sender, message.meta["batch_id"])  # an int: its schema requires it
                 if batch is None:  # evicted here since the request listed it; the use is lost
                     raise ProtocolError("unknown_batch", f"batch_repeat of batch {batch_id}, "
                                                          "which this learner no longer holds")
