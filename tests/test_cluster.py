@@ -18,6 +18,7 @@ from prometheus_client.parser import text_string_to_metric_families
 
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
+from disastervc.common.training.summary import TRANSPORT_KEYS
 from disastervc.services.coordinator.cluster import ephemeral_port_floor, free_port
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 
@@ -107,6 +108,16 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
     assert reported == {"actor0", "actor1"}
     assert all(0.0 <= r["zeta"] <= 1.0 and r["xi"] >= 0.0
                for line in timeline for r in line["episode_reports"].values())
+    # every batch an actor sent is accounted for, with the counters the processes ended with: taken into
+    # the RER, refused, or in flight at the stop (the replay read it while the actors stopped); none lost
+    assert set(TRANSPORT_KEYS) <= set(summary)
+    assert summary["trajectory_batches_sent"] == sum(processes[a]["batches_sent"] for a in ("actor0", "actor1"))
+    assert summary["trajectory_batches_sent"] == (summary["trajectory_batches_received"]
+                                                  + summary["trajectory_batches_rejected"]
+                                                  + summary["batches_in_flight_at_stop"] + summary["batches_lost"])
+    assert summary["batches_lost"] == 0, summary
+    assert processes["replay"]["batches_in_flight_at_stop"] == summary["batches_in_flight_at_stop"]
+    assert all(entry["counters"] == "final" for entry in processes.values())
     # no process left running, and all stopped cleanly
     for name, entry in processes.items():
         assert entry["exit_codes"] == [0], name

@@ -116,8 +116,9 @@ def test_a_use_of_a_batch_the_learner_holds_goes_as_its_id_alone(replay):
     second = ask(dealer, 2, held=[batch_id + 7, batch_id])
     assert second.kind == "batch_repeat" and second.meta["batch_id"] == batch_id
     assert set(second.arrays) == {"uses"} and second.arrays["uses"].tolist() == [2, 2]
-    assert service.replay.occupancy == 0  # b_K = 2 uses: retired, whichever way they went
-    assert service.m_repeats._value.get() == 1 and service.m_served._value.get() == 2
+    # b_K = 2 uses: retired, whichever way they went (counted just after the send, in the replay's thread)
+    assert wait_until(lambda: service.replay.occupancy == 0 and service.m_served._value.get() == 2)
+    assert service.m_repeats._value.get() == 1
     push(context, cluster, batch(), seq=2)
     third = ask(dealer, 3, held=[batch_id])  # a new batch: not held, so sent whole with a new id
     assert third.kind == "batch" and third.meta["batch_id"] == batch_id + 1
@@ -220,3 +221,32 @@ def test_a_connection_that_asks_and_never_reads_is_dropped_instead_of_stalling_t
     assert frames is not None and decode(frames).kind == "batch"
     for sock in (silent, pusher, learner):
         sock.close(linger=0)
+
+
+
+def test_batches_that_arrive_while_the_replay_stops_are_counted_as_in_flight_and_not_stored():
+    cluster = ClusterConfig(trajectories=f"tcp://127.0.0.1:{free_port()}", batches=f"tcp://127.0.0.1:{free_port()}",
+                            stop_flush_s=0.3)
+    service = ReplayService(cluster, capacity=4, max_uses=2, obs_shape=OBS_SHAPE, n_action_components=6,
+                            metrics=MetricsRegistry("replay", process_metrics=False), action_dims=ACTION_DIMS)
+    stop = threading.Event()
+    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    thread.start()
+    context = zmq.Context()
+    pusher = context.socket(zmq.PUSH)
+    pusher.connect(cluster.trajectories)
+    for seq in range(1, 7):  # 4 fill the RER (b_M = 4), 2 wait in the socket: the replay stops reading
+        pusher.send_multipart(encode("trajectory", batch().arrays(), {"actor_id": 0, "episodes": []}, seq, "actor"))
+    pusher.send_multipart(encode("trajectory", batch(action_value=9).arrays(), {"actor_id": 0, "episodes": []}, 7,
+                                 "actor"))  # refused when it is read: counted as rejected, not in flight
+    assert wait_until(lambda: service.m_received._value.get() == 4)
+    time.sleep(0.3)
+    assert service.m_in_flight_at_stop._value.get() == 0  # while it runs, they wait (back-pressure)
+    stop.set()
+    thread.join(timeout=10)
+    assert not thread.is_alive()
+    assert service.m_in_flight_at_stop._value.get() == 2
+    assert service.m_rejected_trajectories.labels(reason="invalid")._value.get() == 1
+    assert service.m_received._value.get() == 4 and service.replay.occupancy == 4
+    pusher.close(linger=0)
+    context.destroy(linger=0)

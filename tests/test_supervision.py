@@ -15,6 +15,7 @@ from pathlib import Path
 import pytest
 
 from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.training.summary import TRANSPORT_KEYS
 from disastervc.services.coordinator.scrape import ClusterView
 from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
 
@@ -183,5 +184,18 @@ def test_the_transport_account_counts_only_refused_trajectories_and_what_a_resta
                                  dvc_messages_rejected_total=3, dvc_replay_occupancy_batches=4))
     view.update("replay", scrape(dvc_trajectory_batches_received_total=1, dvc_replay_occupancy_batches=1))  # restarted
     assert view.transport() == {"trajectory_batches_sent": 12, "trajectory_batches_received": 8,
-                                "trajectory_batches_rejected": 1, "batches_not_received": 3,
-                                "replay_batches_lost_held": 4}
+                                "trajectory_batches_rejected": 1, "batches_in_flight_at_stop": 0,
+                                "batches_unsent_at_stop": 0, "batches_lost": 3, "replay_batches_lost_held": 4,
+                                "replay_batches_held_at_stop": 1}
+    assert set(view.transport()) == set(TRANSPORT_KEYS)
+
+
+def test_batches_that_reach_the_replay_as_the_run_stops_are_in_flight_not_lost():
+    view = ClusterView()
+    view.update("actor0", {"dvc_trajectory_batches_sent_total": [({}, 20)],
+                           "dvc_trajectory_batches_dropped_total": [({"reason": "stopped"}, 1)]})
+    view.update("replay", scrape(dvc_trajectory_batches_received_total=9, dvc_trajectory_batches_rejected_total=1,
+                                 dvc_trajectory_batches_in_flight_at_stop_total=10, dvc_replay_occupancy_batches=8))
+    transport = view.transport()
+    assert transport["batches_in_flight_at_stop"] == 10 and transport["batches_lost"] == 0
+    assert transport["batches_unsent_at_stop"] == 1 and transport["replay_batches_held_at_stop"] == 8

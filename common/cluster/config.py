@@ -88,6 +88,11 @@ class ClusterConfig:
     """First delay before a restart; doubles on each further restart of the same process."""
     stop_timeout_s: float = 8.0
     """SIGTERM, then SIGKILL after this long: every process is gone within it."""
+    stop_flush_s: float = 0.5
+    """At a stop, how long an actor waits for the trajectory batches it queued to leave (LINGER on its
+    close), and how long the replay, stopped together with the actors, goes on reading after the last
+    one arrived (at most stop_timeout_s / 4 in all); what arrives then is counted as in flight at the
+    stop (``batches_in_flight_at_stop`` in summary.json), not lost, and not stored."""
     stall_timeout_s: float = 300.0
     """The coordinator fails a run whose env steps have not moved for this long (every actor blocked:
     a replay gone for good, a learner that takes nothing), instead of waiting forever."""
@@ -123,7 +128,7 @@ class ClusterConfig:
         check_curve_settings(self)
         check_hosts(self)  # hosts, ports, and CURVE on the endpoints a multi-host run really binds
         for name in ("republish_interval_s", "weights_wait_s", "restart_backoff_s", "stop_timeout_s",
-                     "scrape_interval_s", "stall_timeout_s"):
+                     "stop_flush_s", "scrape_interval_s", "stall_timeout_s"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int | float) or not 0 < value < math.inf:
                 raise ValueError(f"cluster.{name} must be a finite number of seconds > 0, got {value!r}")

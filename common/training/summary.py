@@ -1,6 +1,6 @@
 """The summary.json of a training run, one vocabulary for ``dvc-train`` and ``dvc-cluster up``: both
-write at least :data:`SUMMARY_KEYS` with the same meaning (the cluster adds its transport, restarts
-and per-process figures)."""
+write at least :data:`SUMMARY_KEYS` with the same meaning (the cluster adds :data:`TRANSPORT_KEYS`,
+restarts and per-process figures, all as the processes ended)."""
 
 from __future__ import annotations
 
@@ -11,6 +11,18 @@ SUMMARY_KEYS = ("algo", "scene", "run_dir", "env_steps", "updates", "episodes", 
 """``stopped_by``: "budget", the signal's name ("SIGINT", "SIGTERM") or "failed" (the cluster gave up on a
 process). ``checkpoint``: the run's latest.pth (None if it wrote none). ``evaluation``: see
 :func:`evaluation_record`; its mean metrics also appear at the top level."""
+
+
+TRANSPORT_KEYS = ("trajectory_batches_sent", "trajectory_batches_received", "trajectory_batches_rejected",
+                  "batches_in_flight_at_stop", "batches_unsent_at_stop", "batches_lost", "replay_batches_lost_held",
+                  "replay_batches_held_at_stop")
+"""``dvc-cluster up``'s account of trajectory batches, counted when every process has ended. Each batch an
+actor sent was ``_received`` (taken into the RER), ``_rejected`` (refused by the replay's checks), in flight
+at the stop (it reached the replay while the run stopped: counted, not stored) or lost (never arrived: with
+a replay that crashed, or still queued when an actor's stop_flush_s ran out): ``sent = received + rejected
++ in_flight_at_stop + lost``. ``batches_unsent_at_stop``: made by an actor that was stopped before it could
+send them (not among the sent). ``replay_batches_lost_held``: batches a replay held when it was restarted,
+lost with it; ``replay_batches_held_at_stop``: those the RER held at the end, not yet used b_K times."""
 
 
 def evaluation_record(metrics: dict[str, float], episodes: int) -> dict[str, Any]:

@@ -4,6 +4,9 @@ PUSHes n-step trajectory batches to the replay, and takes the newest weights the
 A new actor waits for its first weights (the learner re-publishes the latest periodically, so an
 actor joining after the last publish still gets them). It reports its weight version, policy lag,
 finished episodes' metrics and where its time goes.
+
+On a stop it makes no further batch: one it was still making or waiting to send is counted as dropped
+("stopped"), and the ones already queued leave for the replay within ``cluster.stop_flush_s``.
 """
 
 from __future__ import annotations
@@ -163,11 +166,14 @@ class ActorService:
                 self.m_seconds.labels(part="other").inc(max(encoded - started - timing.env_s - timing.policy_s, 0))
         finally:
             self.sub.close(linger=0)
-            self.push.close(linger=0)
+            # the batches still queued leave for the replay, which reads on while the actors stop; what
+            # cannot leave within stop_flush_s (a replay gone) is what summary.json reports as lost
+            self.push.close(linger=int(self.cluster.stop_flush_s * 1000))
 
     def _send(self, frames: list, stop) -> bool:  # noqa: ANN001
-        """Send, waiting while the replay pushes back (its queue is full); False only if stopped first.
-        Waiting here is the flow control that keeps actors from outrunning the learner."""
+        """Send, waiting while the replay pushes back (its queue is full); False only if stopped first
+        (the batch is then counted as dropped with reason "stopped": made, never sent). Waiting here is
+        the flow control that keeps actors from outrunning the learner."""
         while not stop.is_set():
             if send_message(self.push, frames):
                 return True

@@ -169,9 +169,9 @@ def chaos_report(injections: list[Injection], summary: dict[str, Any]) -> str:
         "",
         f"restarts: {summary.get('restarts', {})}",
         f"trajectory batches sent {summary.get('trajectory_batches_sent', 0)}, received "
-        f"{summary.get('trajectory_batches_received', 0)}, not received {summary.get('batches_not_received', 0)} "
-        "(lost with a killed replay, or still queued in sockets at the end), rejected "
-        f"{summary.get('trajectory_batches_rejected', 0)}, held by a replay that restarted "
+        f"{summary.get('trajectory_batches_received', 0)}, rejected {summary.get('trajectory_batches_rejected', 0)}, "
+        f"in flight at the stop {summary.get('batches_in_flight_at_stop', 0)}, lost "
+        f"{summary.get('batches_lost', 0)} (with a killed replay), held by a replay that restarted "
         f"{summary.get('replay_batches_lost_held', 0)}",
         f"learner updates at the end: {summary.get('updates', 0)}, weight version {summary.get('weight_version', 0)}",
     ]

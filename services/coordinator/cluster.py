@@ -32,15 +32,20 @@ from disastervc.common.training.progress import Progress
 from disastervc.common.training.summary import evaluation_record
 from disastervc.common.wire.security import write_signing_key
 from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
-from disastervc.services.coordinator.hosts import check_remote_hosts, plan_processes, process_spec
+from disastervc.services.coordinator.hosts import (
+    FINAL_METRICS_SUFFIX,
+    check_remote_hosts,
+    plan_processes,
+    process_spec,
+)
 from disastervc.services.coordinator.scrape import ClusterView, parse_samples, scrape_text, total
 from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
 
 log = logging.getLogger(__name__)
-STOP_ORDER = ("actor", "learner", "replay")
+STOP_ORDER = (("actor", "replay"), "learner")
+"""The actors and the replay stop together: the actors make no new batch and flush what they queued,
+which the replay reads and counts as in flight at the stop (cluster.stop_flush_s); then the learner."""
 TIMELINE_FILE = "timeline.jsonl"
-FINAL_METRICS_SUFFIX = ".final.prom"
-"""RUN_DIR/metrics/NAME.final.prom: a process's metrics as it ended, read into summary.json."""
 """RUN_DIR file of one line per scrape (see ``ClusterRun._write_timeline``)."""
 
 
@@ -134,6 +139,8 @@ class ClusterRun:
         self.m_running = self.metrics.gauge("dvc_cluster_processes_running", "Child processes alive.")
         self.view = ClusterView()
         self.last_metrics_text: dict[str, str] = {}
+        self.final_counters: set[str] = set()
+        """Processes whose counters in summary.json are those they ended with (the others': a last scrape)."""
         self.process_configs: dict[Path, str] = {}
         if cluster.hosts:
             actors = 0 if self.synchronous else sum(host.actors for host in cluster.hosts)
@@ -283,6 +290,7 @@ class ClusterRun:
                 text = path.read_text()
                 self.last_metrics_text[name] = text
                 self.view.update(name, parse_samples(text))
+                self.final_counters.add(name)
                 path.unlink()
 
     def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
@@ -310,8 +318,9 @@ class ClusterRun:
         return summary
 
     def _process_report(self, supervisor: Supervisor) -> dict[str, Any]:
-        """Per process: pids it ran as, exit codes, restarts, and key values of its last scrape, whose
-        full text is kept in RUN_DIR/metrics/NAME.prom."""
+        """Per process: pids it ran as, exit codes, restarts, and key values of the metrics it ended with
+        (``counters``: "final"; a process on an SSH host: "last_scrape", of its last scrape), whose full
+        text is kept in RUN_DIR/metrics/NAME.prom."""
         folder = self.run_dir / "metrics"
         folder.mkdir(exist_ok=True)
         report: dict[str, Any] = {}
@@ -320,14 +329,19 @@ class ClusterRun:
             (folder / f"{name}.prom").write_text(text)
             samples = parse_samples(text) if text else {}
             entry: dict[str, Any] = {"pids": managed.pids, "exit_codes": managed.exit_codes,
-                                     "restarts": managed.restarts}
+                                     "restarts": managed.restarts,
+                                     "counters": "final" if name in self.final_counters else "last_scrape"}
             for key, metric in (("env_steps", "dvc_env_steps_total"), ("updates", "dvc_learner_updates_total"),
                                 ("weight_version", "dvc_actor_weight_version"),
                                 ("batches_sent", "dvc_trajectory_batches_sent_total"),
                                 ("batches_received", "dvc_trajectory_batches_received_total"),
+                                ("batches_in_flight_at_stop", "dvc_trajectory_batches_in_flight_at_stop_total"),
                                 ("batches_served", "dvc_replay_batches_served_total")):
                 if metric in samples:
                     entry[key] = total(samples, metric)
+            if "dvc_trajectory_batches_dropped_total" in samples:
+                entry["batches_unsent_at_stop"] = total(samples, "dvc_trajectory_batches_dropped_total",
+                                                        reason="stopped")
             if "dvc_learner_batches_received_total" in samples:
                 entry["batches_by_actor"] = {labels.get("actor", "?"): value for labels, value
                                              in samples["dvc_learner_batches_received_total"]}

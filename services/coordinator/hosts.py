@@ -37,6 +37,9 @@ from disastervc.services.coordinator.supervisor import ProcessSpec
 SSH_BASE_OPTIONS = ("-T", "-o", "BatchMode=yes", "-o", "ServerAliveInterval=5", "-o", "ServerAliveCountMax=3")
 """No pty; never prompt (key authentication only); give up on a dead connection within ~15 s."""
 PROCESS_CONFIG_DIR = "process-config"
+FINAL_METRICS_SUFFIX = ".final.prom"
+"""RUN_DIR/metrics/NAME.final.prom: a process's metrics as it ended (``--final-metrics``), which the
+coordinator reads into summary.json; a process on an SSH host writes none (its host's disk)."""
 REMOTE_WRAPPER = r"""
 grace_ticks=$1; shift
 exec 3<&0 </dev/null
@@ -113,8 +116,9 @@ def _planned(cluster: ClusterConfig, run_dir: Path, host: HostConfig, name: str,
         args += ("--actor-id", name[len("actor"):])
     if service == "learner" and synchronous:
         args += ("--synchronous",)
-    if not host.remote:  # remote logs come back through ssh's stdout
-        args += ("--log-file", str(run_dir / "logs" / f"{name}.log"))
+    if not host.remote:  # remote logs come back through ssh's stdout; its final metrics stay there
+        args += ("--log-file", str(run_dir / "logs" / f"{name}.log"),
+                 "--final-metrics", str(run_dir / "metrics" / f"{name}{FINAL_METRICS_SUFFIX}"))
     return PlannedProcess(name, service, host, args, metrics_port, process_cluster(cluster, host), config_path)
 
 

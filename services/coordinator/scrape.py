@@ -10,6 +10,8 @@ from dataclasses import dataclass, field
 from prometheus_client.parser import text_string_to_metric_families
 
 Samples = dict[str, list[tuple[dict[str, str], float]]]
+UNSENT_AT_STOP = "unsent_at_stop"
+"""Batches an actor made but did not send because the stop came first (dropped, reason "stopped")."""
 EPISODE_GAUGES = {"zeta": "dvc_episode_zeta_ratio", "sigma": "dvc_episode_sigma_ratio",
                   "kappa": "dvc_episode_kappa_ratio", "xi": "dvc_episode_xi"}
 
@@ -66,9 +68,11 @@ class ClusterView:
 
     COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
                 "dvc_trajectory_batches_received_total", "dvc_trajectory_batches_rejected_total",
-                "dvc_messages_rejected_total",
+                "dvc_trajectory_batches_in_flight_at_stop_total", "dvc_messages_rejected_total",
                 "dvc_trajectory_batches_dropped_total", "dvc_replay_batches_dropped_total",
                 "dvc_replay_batches_served_total", "dvc_learner_updates_total", "dvc_learner_transitions_total")
+    LABELLED_COUNTERS = {UNSENT_AT_STOP: ("dvc_trajectory_batches_dropped_total", {"reason": "stopped"})}
+    """Totals of one labelled series, under their own key."""
 
     def update(self, process: str, samples: Samples | None) -> dict[str, float] | None:
         """Fold in one scrape of ``process``; returns that process's latest episode metrics when it
@@ -80,6 +84,8 @@ class ClusterView:
         self._count_lost_held(process, samples)
         for name in self.COUNTERS:
             self.counters.setdefault(name, MonotonicTotal()).observe(process, total(samples, name))
+        for key, (name, labels) in self.LABELLED_COUNTERS.items():
+            self.counters.setdefault(key, MonotonicTotal()).observe(process, total(samples, name, **labels))
         if "dvc_learner_weight_version" in samples:
             self.weight_version = int(total(samples, "dvc_learner_weight_version"))
         episodes = total(samples, "dvc_episodes_total")
@@ -104,11 +110,16 @@ class ClusterView:
         return int(counter.value) if counter else 0
 
     def transport(self) -> dict[str, int]:
-        """The summary's account of trajectory batches: sent, received, rejected by the replay, sent but
-        neither (lost with a killed replay, or still queued at the end) and held by a replay that restarted."""
+        """The summary's account of trajectory batches (the keys of
+        :data:`~disastervc.common.training.summary.TRANSPORT_KEYS`): every batch an actor sent was taken
+        into the RER, refused, in flight at the stop (it reached the replay while it stopped) or lost."""
         sent = self.count("dvc_trajectory_batches_sent_total")
         received = self.count("dvc_trajectory_batches_received_total")
         rejected = self.count("dvc_trajectory_batches_rejected_total")
+        in_flight = self.count("dvc_trajectory_batches_in_flight_at_stop_total")
         return {"trajectory_batches_sent": sent, "trajectory_batches_received": received,
-                "trajectory_batches_rejected": rejected, "batches_not_received": max(sent - received - rejected, 0),
-                "replay_batches_lost_held": int(self.lost_held)}
+                "trajectory_batches_rejected": rejected, "batches_in_flight_at_stop": in_flight,
+                "batches_unsent_at_stop": self.count(UNSENT_AT_STOP),
+                "batches_lost": max(sent - received - rejected - in_flight, 0),
+                "replay_batches_lost_held": int(self.lost_held),
+                "replay_batches_held_at_stop": int(sum(self.held.values()))}

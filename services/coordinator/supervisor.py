@@ -1,7 +1,8 @@
 """Child processes of a run: start, watch, restart with backoff within a budget, stop in order.
 
 Children run in their own sessions, so a Ctrl-C in the terminal reaches only the coordinator, which
-then stops them in a chosen order (actors, learner, replay): SIGTERM, then SIGKILL after a timeout.
+then stops them in a chosen order (the actors and the replay together, so the replay takes in what the
+actors still had queued, then the learner): SIGTERM, then SIGKILL after a timeout.
 
 A process on another host is its local ``ssh`` child (``ProcessSpec.remote``): it is signalled
 through the SSH session, by the lines ``TERM`` / ``KILL`` on its stdin that the remote wrapper
@@ -182,12 +183,13 @@ class Supervisor:
     def running(self) -> int:
         return sum(m.popen is not None and m.popen.poll() is None for m in self.processes.values())
 
-    def stop(self, order: tuple[str, ...], timeout_s: float) -> None:
-        """SIGTERM the services of each kind in ``order`` (waiting for each kind), SIGKILL stragglers;
-        every child is gone when this returns."""
+    def stop(self, order: tuple[str | tuple[str, ...], ...], timeout_s: float) -> None:
+        """SIGTERM the services of each step of ``order`` (a kind, or kinds stopped together), waiting
+        for each step, SIGKILL stragglers; every child is gone when this returns."""
         deadline = time.monotonic() + timeout_s
-        for service in order:
-            group = [m for m in self.processes.values() if m.spec.service == service]
+        for step in order:
+            kinds = (step,) if isinstance(step, str) else step
+            group = [m for m in self.processes.values() if m.spec.service in kinds]
             for managed in group:
                 self._signal(managed, signal.SIGTERM)
             per_kind = max(0.5, (deadline - time.monotonic()) / max(1, len(order)))

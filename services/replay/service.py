@@ -18,6 +18,12 @@ outstanding (more are rejected as "flood"), and a connection that ever flooded i
 other request waits, so a flood cannot take batches from a learner that keeps to its credit. Every send
 is non-blocking, and a connection whose pipe is full (it asks and does not read) loses all its requests
 instead of stalling the loop.
+
+A stop is orderly: the coordinator stops the replay together with the actors, and the replay reads on
+until no trajectory has come for ``cluster.stop_flush_s`` (the actors' queued batches flush into it
+while they stop). What arrives then is checked and counted as in flight at the stop
+(``dvc_trajectory_batches_in_flight_at_stop_total``), not stored, so summary.json does not report it
+as lost.
 """
 
 from __future__ import annotations
@@ -46,6 +52,7 @@ log = logging.getLogger(__name__)
 DRAIN_PER_POLL = 16
 MAX_FLOODERS = 4096
 """Connections remembered as having flooded (the least recent forgotten), so reconnecting cannot grow it."""
+IN_FLIGHT_AT_STOP = "dvc_trajectory_batches_in_flight_at_stop_total"
 
 
 @dataclass
@@ -119,6 +126,9 @@ class ReplayService:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_rejected_trajectories = metrics.create(catalogue.TRAJECTORIES_REJECTED)
+        self.m_in_flight_at_stop = metrics.counter(
+            IN_FLIGHT_AT_STOP, "Trajectory batches that reached the replay after its stop began: checked and "
+            "counted, not stored (in flight at the stop, not lost).")
         self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
         self.m_repeats = metrics.counter("dvc_replay_batches_repeated_total",
                                          "Uses sent as a batch_repeat: the id only, the learner held the batch.")
@@ -154,7 +164,27 @@ class ReplayService:
             if self.router in ready:
                 self._drain_requests()
             self._answer_requests()
+        self._drain_at_stop()
         self.close()
+
+    def _drain_at_stop(self) -> None:
+        """Read the trajectories that still arrive (the actors stop at the same time and flush what they
+        queued) until none has come for ``stop_flush_s``, within ``stop_timeout_s / 4``; each valid one
+        is counted as in flight at the stop, an invalid one as rejected."""
+        quiet_ms = int(self.cluster.stop_flush_s * 1000)
+        deadline = time.monotonic() + self.cluster.stop_timeout_s / 4
+        arrived = 0
+        while time.monotonic() < deadline:
+            frames = recv_message(self.pull, min(quiet_ms, max(int((deadline - time.monotonic()) * 1000), 0)),
+                                  copy=False)
+            if frames is None:
+                break
+            if self._checked_trajectory(frames) is not None:
+                self.m_in_flight_at_stop.inc()
+                arrived += 1
+        if arrived:
+            log.info("replay: %d trajectory batches arrived while stopping (in flight at the stop, not stored)",
+                     arrived)
 
     def _has_room(self) -> bool:
         """Take a new batch only into a free slot (Algorithm 2: a batch is replaced once it reached b_K
@@ -173,6 +203,21 @@ class ReplayService:
             self._accept_trajectory(frames)
 
     def _accept_trajectory(self, frames: list) -> None:
+        checked = self._checked_trajectory(frames)
+        if checked is None:
+            return
+        batch, actor_id = checked
+        before = self.replay.dropped_transitions
+        before_batches = self.replay.dropped_batches
+        self.replay.add(StoredBatch(batch=batch, actor_id=actor_id, batch_id=self.next_batch_id), batch.n_transitions)
+        self.next_batch_id += 1
+        self.m_received.inc()
+        self.m_dropped_transitions.inc(self.replay.dropped_transitions - before)
+        self.m_dropped_batches.inc(self.replay.dropped_batches - before_batches)
+        self.m_occupancy.set(self.replay.occupancy)
+
+    def _checked_trajectory(self, frames: list) -> tuple[TrajectoryBatch, int] | None:
+        """The batch and its actor id, or None when it was rejected (counted by reason)."""
         try:
             message = decode(frames, self.trajectory_schema)
             batch = TrajectoryBatch.from_arrays(message.arrays)
@@ -184,19 +229,11 @@ class ReplayService:
                 self.bounds.check(batch, message.meta["actor_id"])
         except ProtocolError as exc:
             self._reject(exc.reason, exc.detail, trajectory=True)
-            return
+            return None
         except ValueError as exc:
             self._reject("invalid", str(exc), trajectory=True)
-            return
-        before = self.replay.dropped_transitions
-        before_batches = self.replay.dropped_batches
-        self.replay.add(StoredBatch(batch=batch, actor_id=int(message.meta["actor_id"]), batch_id=self.next_batch_id),
-                        batch.n_transitions)
-        self.next_batch_id += 1
-        self.m_received.inc()
-        self.m_dropped_transitions.inc(self.replay.dropped_transitions - before)
-        self.m_dropped_batches.inc(self.replay.dropped_batches - before_batches)
-        self.m_occupancy.set(self.replay.occupancy)
+            return None
+        return batch, int(message.meta["actor_id"])
 
     def _reject(self, reason: str, detail: str, trajectory: bool = False) -> None:
         self.m_rejected.labels(reason=reason).inc()
