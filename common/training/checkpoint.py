@@ -18,7 +18,9 @@ import torch
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = "disastervc-checkpoint/1"
+FILE_FORMAT = "disastervc-checkpoint/1"
+"""The ``format`` of a checkpoint file's envelope; the learner state inside carries its own
+(:data:`disastervc.common.algos.learner.CHECKPOINT_FORMAT`)."""
 _NAME = re.compile(r"^update-(\d{9})\.pth$")
 
 
@@ -32,7 +34,7 @@ def save_checkpoint(folder: Path, updates: int, payload: dict[str, Any], keep: i
     A file numbered above ``updates`` is not this run's, so cleanup leaves it alone."""
     folder.mkdir(parents=True, exist_ok=True)
     target = folder / f"update-{updates:09d}.pth"
-    document = {"format": CHECKPOINT_FORMAT, **payload}
+    document = {"format": FILE_FORMAT, **payload}
     with tempfile.NamedTemporaryFile(dir=folder, prefix=".tmp-", suffix=".pth", delete=False) as handle:
         temporary = Path(handle.name)
     try:
@@ -105,7 +107,7 @@ def load_checkpoint(path: Path, map_location: str | torch.device = "cpu") -> dic
         document = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # torch raises many types for a corrupt or foreign file
         raise CheckpointError(f"checkpoint {path}: cannot be read ({type(exc).__name__}: {exc})") from None
-    if not isinstance(document, dict) or document.get("format") != CHECKPOINT_FORMAT:
+    if not isinstance(document, dict) or document.get("format") != FILE_FORMAT:
         raise CheckpointError(f"checkpoint {path}: not a DisasterVC checkpoint "
                               f"(format {document.get('format') if isinstance(document, dict) else None!r})")
     return document
