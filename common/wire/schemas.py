@@ -25,8 +25,9 @@ class Kind(StrEnum):
     WEIGHTS = "weights"
     """learner -> actors (PUB): model state tensors, meta ``version``."""
     BATCH_REQUEST = "batch_request"
-    """learner -> replay: meta ``batch_size`` (sequences wanted) and optional ``held``, the
-    ``batch_id`` s of this replay's batches that the learner keeps (at most MAX_HELD_BATCHES ints)."""
+    """learner -> replay: meta ``batch_size`` (the learner's batch in transitions; the replay does not read
+    it, it serves the batches it stores as they are) and optional ``held``, the ``batch_id`` s of this
+    replay's batches that the learner keeps (at most MAX_HELD_BATCHES ints)."""
     BATCH = "batch"
     """replay -> learner: trajectories concatenated along B, optional ``uses`` per sequence, and
     (meta ``batch_id``) the replay's number for the batch."""
