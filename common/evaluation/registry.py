@@ -1,9 +1,10 @@
 """Policies :func:`~disastervc.common.evaluation.evaluate.evaluate` can run by name (``dvc-eval --algo``).
 
-The planners are registered here; learned algorithms add themselves with :func:`register_policy`::
+The planners are registered here; learned algorithms add themselves with :func:`register_policy`, as
+:mod:`disastervc.common.training.learned_policies` does::
 
     def build_impala(checkpoint: Path | None, device: str, options: Mapping[str, Any]) -> Policy:
-        return LearnedPolicy.load(checkpoint, device=device, **options)
+        return load_learned_policy("impala", checkpoint, device, greedy=bool(options.get("greedy")))
 
     register_policy("impala", build_impala, needs_checkpoint=True, description="IMPALA (section 6.3)")
 
