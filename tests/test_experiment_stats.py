@@ -21,9 +21,9 @@ from disastervc.common.experiments.ranking import resolved_ranks
 from disastervc.common.experiments.results import (
     Evaluation,
     ExperimentResult,
+    ExperimentRun,
     ResultsSchemaError,
     ResumeError,
-    RunResult,
     load_results,
 )
 from disastervc.common.experiments.stats import bootstrap_interval
@@ -84,11 +84,11 @@ def _evaluation(mode: str, centre: dict[str, float], spread: float, episodes: in
 
 
 def _row(label: str, algo: str, setting: dict[str, float], centre: dict[str, float], seeds: int = 2,
-         spread: float = 0.01, greedy: dict[str, float] | None = None, experiment: str = "main") -> list[RunResult]:
+         spread: float = 0.01, greedy: dict[str, float] | None = None, experiment: str = "main") -> list[ExperimentRun]:
     spec = RunSpec(experiment=experiment, label=label, algo=algo, scene="city-earthquake", setting=setting,
                    run_dir=f"runs/{label}", architecture="ego" if algo not in ("sp-ga", "random") else "")
     if not spec.learned:
-        return [RunResult(spec=spec, evaluations={"planned": _evaluation("planned", centre, spread, 20, 0)},
+        return [ExperimentRun(spec=spec, evaluations={"planned": _evaluation("planned", centre, spread, 20, 0)},
                           train=None, curves={})]
     runs = []
     for seed_spec in expand_seeds([spec], seeds):
@@ -96,7 +96,7 @@ def _row(label: str, algo: str, setting: dict[str, float], centre: dict[str, flo
         evaluations = {"sampled": _evaluation("sampled", centre, spread, 20, seed),
                        "greedy": _evaluation("greedy", greedy or centre, spread, 20, 100 + seed)}
         curve = [[float(step), 0.1 * seed + step / 1000] for step in (10, 20, 30)]
-        runs.append(RunResult(spec=seed_spec, evaluations=evaluations,
+        runs.append(ExperimentRun(spec=seed_spec, evaluations=evaluations,
                               train={"env_steps": 30, "updates": 2, "episodes": 1, "wall_s": 0.1},
                               curves={"xi": curve, "zeta": curve}))
     return runs
@@ -106,7 +106,7 @@ ALGOS = {"DRL-DisasterVC(3D)": "drl-disastervc", "IMPALA": "impala", "IMPACT": "
          "SP": "sp-ga", "Random": "random"}
 
 
-def _result(experiment: str, runs: list[RunResult], preset=PAPER) -> ExperimentResult:
+def _result(experiment: str, runs: list[ExperimentRun], preset=PAPER) -> ExperimentResult:
     return ExperimentResult(experiment=experiment, preset=preset.for_experiment(experiment), command="test",
                             machine=MACHINE, started_utc="now", wall_s=1.0, runs=runs)
 
@@ -308,7 +308,7 @@ def _fake_execute_run(calls: list[RunSpec], stop_after: int | None = None):
             raise KeyboardInterrupt
         calls.append(spec)
         modes = preset.eval_modes if spec.learned else ("planned",)
-        return RunResult(spec=spec, evaluations={m: _evaluation(m, {"xi": 0.1}, 0.01, preset.eval_episodes, 0)
+        return ExperimentRun(spec=spec, evaluations={m: _evaluation(m, {"xi": 0.1}, 0.01, preset.eval_episodes, 0)
                                                  for m in modes},
                          train={"env_steps": 1, "updates": 1, "episodes": 0, "wall_s": 0.0} if spec.learned else None,
                          curves={})

@@ -38,7 +38,7 @@ from disastervc.common.experiments.report import NOT_RUN, render_report
 from disastervc.common.experiments.runner import (
     Evaluation,
     ExperimentResult,
-    RunResult,
+    ExperimentRun,
     execute_plan,
     load_results,
     machine_info,
@@ -129,11 +129,11 @@ def test_text_figures_are_parsed_and_matched():
     assert len(text_figures("U")) == 5 and len(text_figures("P")) == 2
 
 
-def _fake_run(label: str, algo: str, setting: dict, xi: float, scene: str = "city-earthquake") -> RunResult:
+def _fake_run(label: str, algo: str, setting: dict, xi: float, scene: str = "city-earthquake") -> ExperimentRun:
     episodes = {name: [xi if name == "xi" else 0.5] * 3 for name in METRICS}
     spec = RunSpec(experiment="pois", label=label, algo=algo, scene=scene, setting=setting)
     modes = ("sampled", "greedy") if spec.learned else ("planned",)
-    return RunResult(spec=spec, evaluations={mode: Evaluation(mode, episodes, 0.0) for mode in modes}, train=None,
+    return ExperimentRun(spec=spec, evaluations={mode: Evaluation(mode, episodes, 0.0) for mode in modes}, train=None,
                      curves={})
 
 

@@ -10,9 +10,9 @@ from disastervc.common.experiments.presets import ALL_ALGORITHMS, EXPERIMENTS, P
 from disastervc.common.experiments.results import (
     Evaluation,
     ExperimentResult,
+    ExperimentRun,
     ResultsSchemaError,
     Row,
-    RunResult,
     load_results,
 )
 from disastervc.common.experiments.runner import execute_plan, run_experiment
@@ -20,7 +20,7 @@ from disastervc.common.experiments.stats import Interval, bootstrap_interval
 
 __all__ = [
     "ALL_ALGORITHMS", "EXPERIMENTS", "PLANS", "PRESETS", "BudgetEstimate", "CityShape", "ClaimCheck", "Evaluation",
-    "ExperimentResult", "Interval", "Preset", "ResultsSchemaError", "Row", "RunResult", "RunSpec",
+    "ExperimentResult", "ExperimentRun", "Interval", "Preset", "ResultsSchemaError", "Row", "RunSpec",
     "bootstrap_interval", "check_claims", "estimate", "execute_plan", "expand_seeds", "get_preset", "load_results",
     "run_experiment",
 ]

@@ -19,7 +19,7 @@ from matplotlib.figure import Figure
 
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.experiments.reference import table1_row, table2_cell, text_figures
-from disastervc.common.experiments.results import ExperimentResult, Row, RunResult
+from disastervc.common.experiments.results import ExperimentResult, ExperimentRun, Row
 from disastervc.common.experiments.runner import CURVE_METRICS
 
 GRID_METRICS = (("zeta", "Data collection ratio ζ"), ("sigma", "Dropout ratio σ"),
@@ -211,7 +211,7 @@ def heatmap_plot(result: ExperimentResult, path: Path, mode: str) -> Path:
     return _save(figure, path)
 
 
-def _seed_band(runs: list[RunResult], metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+def _seed_band(runs: list[ExperimentRun], metric: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """The seeds' curves on a common env-step grid: (steps, mean, min, max); None without points."""
     curves = [np.asarray(run.curves.get(metric, []), dtype=float).reshape(-1, 2) for run in runs]
     curves = [c for c in curves if len(c)]

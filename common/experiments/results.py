@@ -1,6 +1,6 @@
 """What an experiment produced, as ``results.json`` holds it (schema 2), and its rows with intervals.
 
-A :class:`RunResult` is one training run (a learned spec at one seed) with its evaluations, one per
+An :class:`ExperimentRun` is one training run (a learned spec at one seed) with its evaluations, one per
 mode, or one planner's evaluation. A :class:`Row` pools the runs of one (setting, algorithm) over
 seeds; its :meth:`Row.interval` is the bootstrap of :mod:`~disastervc.common.experiments.stats`.
 Schema 1 files (one seed, means and standard deviations only, before 2026-12-15) cannot give an
@@ -58,7 +58,7 @@ class Evaluation:
 
 
 @dataclass
-class RunResult:
+class ExperimentRun:
     """One run: a learned spec at one training seed (trained, then evaluated in each mode) or a planner."""
 
     spec: RunSpec
@@ -91,7 +91,7 @@ class RunResult:
 class Row:
     """The runs of one (setting, algorithm) over its seeds."""
 
-    runs: list[RunResult]
+    runs: list[ExperimentRun]
 
     @property
     def spec(self) -> RunSpec:
@@ -142,7 +142,7 @@ class ExperimentResult:
     machine: dict[str, Any]
     started_utc: str
     wall_s: float
-    runs: list[RunResult]
+    runs: list[ExperimentRun]
     eval_seed: int = 0
     """Seed of evaluation episode 0 for every policy (episode i: eval_seed + i)."""
     notes: list[str] = field(default_factory=list)
@@ -156,7 +156,7 @@ class ExperimentResult:
     @cached_property
     def rows(self) -> list[Row]:
         """One row per (setting, algorithm), in plan order."""
-        grouped: dict[Any, list[RunResult]] = {}
+        grouped: dict[Any, list[ExperimentRun]] = {}
         for run in self.runs:
             grouped.setdefault(run.spec.row, []).append(run)
         return [Row(runs) for runs in grouped.values()]
@@ -202,10 +202,10 @@ def _spec_from_dict(values: dict[str, Any]) -> RunSpec:
     return RunSpec(**{**values, "algo_overrides": overrides})
 
 
-def _run_from_dict(values: dict[str, Any]) -> RunResult:
+def _run_from_dict(values: dict[str, Any]) -> ExperimentRun:
     evaluations = {mode: Evaluation(mode=e["mode"], episodes=e["episodes"], wall_s=e["wall_s"])
                    for mode, e in values["evaluations"].items()}
-    return RunResult(spec=_spec_from_dict(values["spec"]), evaluations=evaluations, train=values["train"],
+    return ExperimentRun(spec=_spec_from_dict(values["spec"]), evaluations=evaluations, train=values["train"],
                      curves=values["curves"])
 
 
@@ -243,13 +243,13 @@ class PartialResults:
     def _identity(self) -> dict[str, Any]:
         return {"experiment": self.experiment, "preset": self.preset.to_dict(), "eval_seed": self.eval_seed}
 
-    def save(self, runs: list[RunResult]) -> None:
+    def save(self, runs: list[ExperimentRun]) -> None:
         document = {"schema": SCHEMA_VERSION, **self._identity(), "runs": [run.to_json_dict() for run in runs]}
         temporary = self.path.with_suffix(".json.tmp")
         temporary.write_text(json.dumps(document, allow_nan=False) + "\n")
         temporary.replace(self.path)  # a kill mid-write leaves the previous file whole
 
-    def load(self) -> list[RunResult]:
+    def load(self) -> list[ExperimentRun]:
         """The runs of the file, if any; a :class:`ResumeError` if they were made with another preset or seed."""
         if not self.path.is_file():
             return []

@@ -35,9 +35,9 @@ from disastervc.common.experiments.results import (
     PARTIAL_NAME,
     Evaluation,
     ExperimentResult,
+    ExperimentRun,
     PartialResults,
     ResultsSchemaError,
-    RunResult,
     load_results,
     preset_from_dict,
 )
@@ -104,20 +104,20 @@ def _evaluate(spec: RunSpec, preset: Preset, mode: str, seed: int, device: str) 
 
 
 def execute_run(spec: RunSpec, preset: Preset, device: str = "cpu", seed: int = 0,
-                show_progress: bool = False) -> RunResult:
+                show_progress: bool = False) -> ExperimentRun:
     """Train a learned spec (at ``spec.seed``, else ``seed``) and evaluate it in every mode of
     ``preset.eval_modes``, or evaluate a planner once; every evaluation runs episodes ``seed`` ...
     ``seed + eval_episodes - 1``, so all policies face the same episodes."""
     train = None
     curves: dict[str, list[list[float]]] = {}
     if not spec.learned:
-        return RunResult(spec=spec, evaluations={PLANNER_MODE: _evaluate(spec, preset, PLANNER_MODE, seed, device)},
+        return ExperimentRun(spec=spec, evaluations={PLANNER_MODE: _evaluate(spec, preset, PLANNER_MODE, seed, device)},
                          train=None, curves={})
     register_learned_policies()
     train = _train(spec, preset, device, seed if spec.seed is None else spec.seed, show_progress)
     curves = read_curves(Path(spec.run_dir) / "tb")
     evaluations = {mode: _evaluate(spec, preset, mode, seed, device) for mode in preset.eval_modes}
-    return RunResult(spec=spec, evaluations=evaluations, train=train, curves=curves)
+    return ExperimentRun(spec=spec, evaluations=evaluations, train=train, curves=curves)
 
 
 def estimated_cost_s(spec: RunSpec, preset: Preset) -> float:
@@ -140,7 +140,7 @@ class ProgressLog:
         what = "training + evaluating" if spec.learned else "evaluating"
         self.log(f"[{index + 1}/{len(self.costs)}] {'queued: ' if queued else ''}{what} {spec.describe()}")
 
-    def finished(self, index: int, result: RunResult, run_s: float) -> None:
+    def finished(self, index: int, result: ExperimentRun, run_s: float) -> None:
         self.done += 1
         self.done_cost += self.costs[index]
         elapsed = time.perf_counter() - self.started
@@ -164,7 +164,7 @@ def _worker_init(threads: int) -> None:
 
 
 def _timed_run(spec: RunSpec, preset: Preset, device: str, seed: int, show_progress: bool
-               ) -> tuple[RunResult, float]:
+               ) -> tuple[ExperimentRun, float]:
     started = time.perf_counter()
     result = execute_run(spec, preset, device, seed, show_progress)
     return result, time.perf_counter() - started
@@ -176,13 +176,13 @@ def _stderr_line(line: str) -> None:
 
 def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed: int = 0, jobs: int = 1,
                  log: Callable[[str], None] | None = None, show_progress: bool | None = None,
-                 on_result: Callable[[RunResult], None] | None = None) -> list[RunResult]:
+                 on_result: Callable[[ExperimentRun], None] | None = None) -> list[ExperimentRun]:
     """Every run of ``specs``, in order (``jobs`` > 1: in that many spawned worker processes);
     ``on_result`` is called with each run as it finishes (in this process)."""
     log = log or _stderr_line
     progress = ProgressLog(specs, preset, log)
     bars = preset.show_train_progress if show_progress is None else show_progress
-    results: list[RunResult | None] = [None] * len(specs)
+    results: list[ExperimentRun | None] = [None] * len(specs)
     if jobs <= 1:
         for index, spec in enumerate(specs):
             progress.starting(index, spec)
@@ -269,7 +269,7 @@ def run_experiment(experiment: str, preset: Preset, out: Path, device: str = "cp
                      "of this command; the wall time counts this invocation only.")
     partial.save(finished)
 
-    def keep(run: RunResult) -> None:
+    def keep(run: ExperimentRun) -> None:
         finished.append(run)
         partial.save(finished)
 
@@ -305,6 +305,6 @@ def rewrite_report(out: Path, experiment: str) -> ExperimentResult:
     return result
 
 
-__all__ = ["CURVE_METRICS", "Evaluation", "ExperimentResult", "ResultsSchemaError", "RunResult", "describe_plan",
+__all__ = ["CURVE_METRICS", "Evaluation", "ExperimentResult", "ExperimentRun", "ResultsSchemaError", "describe_plan",
            "estimated_cost_s", "execute_plan", "execute_run", "load_results", "machine_info", "preset_from_dict",
            "read_curves", "rewrite_report", "run_experiment", "write_results"]

@@ -11,14 +11,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from disastervc.common.evaluation import evaluate, make_policy_factory
-from disastervc.common.experiments.results import ExperimentResult, RunResult
+from disastervc.common.experiments.results import ExperimentResult, ExperimentRun
 from disastervc.common.sim.scene import load_scene
 
 FIGURE_EXPERIMENTS = ("main",)
 """The experiments that draw Figure 3's pictures."""
 
 
-def _best_learned(result: ExperimentResult) -> RunResult | None:
+def _best_learned(result: ExperimentResult) -> ExperimentRun | None:
     learned = [row for row in result.rows if row.learned and "sampled" in row.modes]
     if not learned:
         return None
@@ -26,7 +26,7 @@ def _best_learned(result: ExperimentResult) -> RunResult | None:
     return max(row.runs, key=lambda run: run.evaluations["sampled"].summary("xi")["mean"])
 
 
-def _draw(run: RunResult, result: ExperimentResult, out: Path, device: str) -> dict[str, object]:
+def _draw(run: ExperimentRun, result: ExperimentResult, out: Path, device: str) -> dict[str, object]:
     from disastervc.common.sim.render import render_trajectory_png
 
     spec = run.spec
