@@ -57,7 +57,8 @@ def main(args: list[str]) -> int:
     packages = package_dirs()
     fscache = FileSystemCache()
     targets = [os.path.relpath(folder) for folder in packages]
-    sources, options = process_options([*args, *targets], fscache=fscache)
+    config = ["--config-file", str(PROJECT_ROOT / "pyproject.toml")]  # wherever it is run from
+    sources, options = process_options([*config, *args, *targets], fscache=fscache)
     sources = renamed(sources, packages)
     _, messages, blockers = run_build(sources, options, fscache, started, sys.stdout, sys.stderr)
     formatter = util.FancyFormatter(sys.stdout, sys.stderr, options.hide_error_codes)
