@@ -95,3 +95,32 @@ def test_a_signal_keeps_the_finished_episodes(tmp_path, number):
     assert report["interrupted"] is True and report["episodes"] == len(report["per_episode"]) >= 1
     assert f"interrupted: the {report['episodes']} of 100000 episodes that finished" in stderr
     assert "| zeta" in stdout and "Traceback" not in stderr
+
+
+class _OneAtATime:
+    """A learned policy seen through the single-episode protocol only (not a BatchPolicy)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+
+    def reset(self, scene, params, seed):
+        self.inner.reset(scene, params, seed)
+
+    def act(self, obs, env):
+        return self.inner.act(obs, env)
+
+
+@pytest.mark.parametrize("greedy", [False, True])
+def test_side_by_side_episodes_score_exactly_as_one_at_a_time(tiny_checkpoint, greedy):
+    from disastervc.common.evaluation.evaluate import BATCH_EPISODES, BatchPolicy, evaluate
+    from disastervc.common.training.learned_policies import load_learned_policy
+
+    policy = load_learned_policy("impala", tiny_checkpoint, greedy=greedy)
+    assert isinstance(policy, BatchPolicy)
+    episodes = BATCH_EPISODES + 3  # two groups
+    batched = evaluate(lambda: policy, "tiny", episodes=episodes, seed=5, progress=False)
+    single = evaluate(lambda: _OneAtATime(policy), "tiny", episodes=episodes, seed=5, progress=False)
+    assert [e.seed for e in batched.episodes] == list(range(5, 5 + episodes))
+    assert [e.to_json_dict() for e in batched.episodes] == [e.to_json_dict() for e in single.episodes]
+    if not greedy:  # the seeds matter: not every episode is the same
+        assert len({e.episode_return for e in batched.episodes}) > 1

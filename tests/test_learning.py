@@ -20,7 +20,7 @@ import pytest
 from disastervc.common.evaluation.evaluate import evaluate
 from disastervc.common.planners.random_policy import RandomPolicy
 from disastervc.common.training.config import TrainConfig
-from disastervc.common.training.evaluation import evaluate_policy
+from disastervc.common.training.learned_policies import evaluate_actor_policy
 from disastervc.common.training.serial import SerialTrainer
 
 SCENE = "small-city"
@@ -43,10 +43,10 @@ def test_training_collects_far_more_than_random_and_than_its_start(random_baseli
     config = TrainConfig(algo="drl-disastervc", scene=SCENE, total_env_steps=STEPS, run_dir=str(tmp_path),
                          seed=0, eval_episodes=0, algo_overrides=OVERRIDES)
     trainer = SerialTrainer(config, show_progress=False)
-    untrained = evaluate_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, {}, seed=1)
+    untrained = evaluate_actor_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, {}, seed=1).means()
     summary = trainer.run()
     assert summary.env_steps >= STEPS and summary.updates > 0
-    ours = evaluate_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, {}, seed=1)
+    ours = evaluate_actor_policy(trainer.workers[0].policy, trainer.scene, EVAL_EPISODES, {}, seed=1).means()
     report = (f"zeta {ours['zeta']:.3f} xi {ours['xi']:.5f} after {STEPS} steps; untrained zeta "
               f"{untrained['zeta']:.3f} xi {untrained['xi']:.5f}; random zeta {random_baseline['zeta']:.3f} "
               f"xi {random_baseline['xi']:.5f}")

@@ -42,13 +42,19 @@ def joint_entropy(logits: torch.Tensor, action_dims: Sequence[int]) -> torch.Ten
     return total
 
 
+RowGenerators = Sequence[torch.Generator]
+"""One torch Generator per row of a batch: row i draws what a batch of one with generator i would."""
+
+
 def sample_actions(logits: torch.Tensor, action_dims: Sequence[int],
-                   rng: np.random.Generator | torch.Generator | None, greedy: bool = False
+                   rng: np.random.Generator | torch.Generator | RowGenerators | None, greedy: bool = False
                    ) -> tuple[torch.Tensor, torch.Tensor]:
     """Draw one action per row: (N, U * 3) int64 indices and their joint log-prob (N,).
 
     Inverse-CDF sampling from uniforms drawn by ``rng`` (a numpy Generator or a torch Generator on
-    the logits' device), so a seeded actor is reproducible. ``greedy`` takes each component's mode.
+    the logits' device), so a seeded actor is reproducible; or by one torch Generator per row, so that
+    episodes evaluated together draw exactly what each would alone. ``greedy`` takes each component's
+    mode.
     """
     n_rows, n_uvs = logits.shape[0], logits.shape[1]
     picks, picked_log_probs = [], []
@@ -59,6 +65,11 @@ def sample_actions(logits: torch.Tensor, action_dims: Sequence[int],
             continue
         if isinstance(rng, np.random.Generator):
             uniform = torch.from_numpy(rng.random((n_rows, n_uvs, 1))).to(logits.device, logits.dtype)
+        elif isinstance(rng, Sequence):
+            if len(rng) != n_rows:
+                raise ValueError(f"one generator per row: got {len(rng)} for {n_rows} rows")
+            uniform = torch.cat([torch.rand((1, n_uvs, 1), generator=g, device=logits.device, dtype=logits.dtype)
+                                 for g in rng])
         else:
             uniform = torch.rand((n_rows, n_uvs, 1), generator=rng, device=logits.device, dtype=logits.dtype)
         cdf = log_probs.exp().cumsum(-1)
@@ -68,6 +79,14 @@ def sample_actions(logits: torch.Tensor, action_dims: Sequence[int],
     actions = torch.stack(picks, dim=-1).reshape(n_rows, n_uvs * len(action_dims)).to(torch.int64)
     # the joint log-prob of what was drawn, from the log-softmax already at hand (= joint_log_prob)
     return actions, torch.stack(picked_log_probs, dim=-1).sum(dim=(-1, -2))
+
+
+def action_triple(action_dims: Sequence[int]) -> tuple[int, int, int]:
+    """(n_polar, n_azimuth, n_distance) as ints; anything but three of them is a ValueError."""
+    dims = tuple(int(v) for v in action_dims)
+    if len(dims) != 3:
+        raise ValueError(f"action_dims must be (n_polar, n_azimuth, n_distance), got {tuple(action_dims)}")
+    return dims[0], dims[1], dims[2]
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from torch import nn
 from disastervc.common.algos import losses
 from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.config import AlgoConfig
-from disastervc.common.algos.distributions import ActionLayout, flat_move_index, joint_log_prob
+from disastervc.common.algos.distributions import ActionLayout, action_triple, flat_move_index, joint_log_prob
 from disastervc.common.algos.normalization import ReturnScale
 from disastervc.common.algos.objectives import PolicyTerms, pixel_control_term, policy_terms
 from disastervc.common.models.ego import EgoNet
@@ -98,7 +98,7 @@ class Learner:
         self.config = config
         self.obs_shape = tuple(int(v) for v in obs_shape)
         self.n_uvs = int(n_uvs)
-        self.action_dims = tuple(int(v) for v in action_dims)
+        self.action_dims = action_triple(action_dims)
         self.device = torch.device(device)
         self.layout = ActionLayout(self.action_dims, config.per_move_policy)
         self.model: DisasterVCNet | EgoNet = build_model(self.obs_shape, self.n_uvs, self.action_dims, config)

@@ -9,7 +9,7 @@ import numpy as np
 import torch
 
 from disastervc.common.algos.config import AlgoConfig
-from disastervc.common.algos.distributions import ActionLayout, sample_actions
+from disastervc.common.algos.distributions import ActionLayout, RowGenerators, action_triple, sample_actions
 from disastervc.common.algos.learner import check_checkpoint_format
 from disastervc.common.models.network import build_model
 
@@ -21,7 +21,7 @@ class ActorPolicy:
                  device: str | torch.device = "cpu") -> None:
         self.obs_shape = tuple(int(v) for v in obs_shape)
         self.n_uvs = int(n_uvs)
-        self.action_dims = tuple(int(v) for v in action_dims)
+        self.action_dims = action_triple(action_dims)
         self.config = config
         self.device = torch.device(device)
         self.layout = ActionLayout(self.action_dims, config.per_move_policy)
@@ -30,9 +30,10 @@ class ActorPolicy:
         self.version = 0
         """Version of the weights in use (0: the random initial weights)."""
 
-    def act(self, obs: np.ndarray, rng: np.random.Generator | torch.Generator | None = None,
+    def act(self, obs: np.ndarray, rng: np.random.Generator | torch.Generator | RowGenerators | None = None,
             greedy: bool = False) -> tuple[np.ndarray, np.ndarray]:
-        """obs (N, 2, Z, X, Y) float32 -> (actions int64 (N, U * 3) UV-major, joint log-prob float32 (N,))."""
+        """obs (N, 2, Z, X, Y) float32 -> (actions int64 (N, U * 3) UV-major, joint log-prob float32 (N,)).
+        ``rng``: see :func:`~disastervc.common.algos.distributions.sample_actions`."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape[1:] != self.obs_shape:
             raise ValueError(f"expected observations (N, {', '.join(map(str, self.obs_shape))}), "

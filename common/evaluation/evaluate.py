@@ -1,14 +1,22 @@
 """Evaluation protocol of section 6.2: run a policy for whole episodes (T slots) N times (50 in the
 paper) and report the mean of the four metrics of eqs 4-7 and the energy used.
 
-Every number comes from the env's own ``info`` after the last step, so planners and learned policies
-are scored by one implementation. Episode ``i`` uses seed ``seed + i`` for both the env and the policy.
+Every number comes from the simulator's own metrics after the last step, so planners and learned
+policies are scored by one implementation. Episode ``i`` uses seed ``seed + i`` for both the env and the
+policy. This is the one evaluation protocol: ``dvc-eval``, the experiments and both trainers' final
+evaluations (``dvc-train``, ``dvc-cluster up``) call :func:`evaluate`.
+
+A policy that also implements :class:`BatchPolicy` (the learned ones) plays up to ``BATCH_EPISODES``
+episodes side by side in one :class:`~disastervc.common.sim.batched.BatchedDisasterSim`, one forward
+pass per slot for all of them, each episode drawing its actions from its own generator seeded
+``seed + i``: the same episodes, numbers and seeds as one at a time (tests/test_evaluation.py checks it),
+several times faster.
 """
 
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -16,13 +24,18 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 from tqdm import tqdm
 
+from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.sim.env import DisasterSimEnv
 from disastervc.common.sim.params import SimParams
 from disastervc.common.sim.scene import Scene
 
 METRIC_NAMES = ("zeta", "sigma", "kappa", "xi", "energy_kj")
 """Eqs 4, 5, 6, 7 and e_T (total energy of all UVs, kJ), in report order."""
+MEAN_NAMES = (*METRIC_NAMES, "episode_return")
+"""What :meth:`EvalResult.means` gives (and the trainers' summary.json ``evaluation`` holds)."""
 DEFAULT_EPISODES = 50
+BATCH_EPISODES = 25
+"""Episodes a :class:`BatchPolicy` plays side by side; a Ctrl-C keeps the groups already finished."""
 
 
 @runtime_checkable
@@ -38,6 +51,18 @@ class Policy(Protocol):
     def reset(self, scene: Scene, params: SimParams, seed: int) -> None: ...
 
     def act(self, obs: np.ndarray, env: DisasterSimEnv) -> np.ndarray: ...
+
+
+@runtime_checkable
+class BatchPolicy(Protocol):
+    """A :class:`Policy` that can also play many episodes at once, from observations alone.
+
+    ``reset_batch`` starts one episode per seed; ``act_batch`` maps observations (N, 2, Z, X, Y) to
+    env actions (N, U * 3), row i drawn exactly as ``act`` would in the episode of seed i."""
+
+    def reset_batch(self, scene: Scene, params: SimParams, seeds: Sequence[int]) -> None: ...
+
+    def act_batch(self, obs: np.ndarray, action_nvec: Sequence[int]) -> np.ndarray: ...
 
 
 @dataclass(frozen=True)
@@ -99,6 +124,12 @@ class EvalResult:
             raise KeyError(f"unknown metric {name!r}; known: {', '.join(METRIC_NAMES)}")
         return MetricSummary.of([getattr(episode, name) for episode in self.episodes])
 
+    def means(self) -> dict[str, float]:
+        """The mean over the episodes of each of :data:`MEAN_NAMES` (empty without episodes)."""
+        if not self.episodes:
+            return {}
+        return {name: float(np.mean([getattr(episode, name) for episode in self.episodes])) for name in MEAN_NAMES}
+
     def to_json_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
         for name in METRIC_NAMES:
@@ -136,6 +167,28 @@ def run_episode(policy: Policy, env: DisasterSimEnv, seed: int,
                          trajectory_m=trajectory, poi_collected_mbit=collected)
 
 
+def run_batched_episodes(policy: BatchPolicy, scene: Scene, params: SimParams, seeds: Sequence[int]
+                         ) -> list[EpisodeResult]:
+    """One whole episode per seed, side by side; the same results as :func:`run_episode` per seed."""
+    envs = BatchedDisasterSim(scene, n_envs=len(seeds), copy=False, **params.to_dict())
+    obs = envs.reset(seed=seeds[0])
+    policy.reset_batch(envs.scene, envs.params, seeds)
+    nvec = [int(n) for n in envs.action_space.nvec]
+    refused = np.zeros(len(seeds), dtype=np.int64)
+    finished: dict[int, EpisodeResult] = {}
+    while len(finished) < len(seeds):
+        obs, _, _, _, info = envs.step(np.asarray(policy.act_batch(obs, nvec), dtype=np.int64))
+        refused += info.refused_moves
+        for episode in info.finished:
+            row = episode.env_index
+            finished.setdefault(row, EpisodeResult(
+                seed=int(seeds[row]), zeta=episode.zeta, sigma=episode.sigma, kappa=episode.kappa, xi=episode.xi,
+                energy_kj=episode.energy_kj, collected_mbit=episode.collected_mbit,
+                dropped_mbit=episode.dropped_mbit, slots=episode.episode_length,
+                episode_return=episode.episode_return, refused_moves=int(refused[row])))
+    return [finished[row] for row in range(len(seeds))]
+
+
 def evaluate(policy_factory: PolicyFactory, scene: str | Path | Scene, episodes: int = DEFAULT_EPISODES,
              seed: int = 0, params: Mapping[str, Any] | None = None, progress: bool = True,
              algo: str = "custom", keep_first_trajectory: bool = False) -> EvalResult:
@@ -153,9 +206,16 @@ def evaluate(policy_factory: PolicyFactory, scene: str | Path | Scene, episodes:
     bar = tqdm(range(episodes), desc=f"eval {algo} on {env.scene.name}", unit="episode", file=sys.stderr,
                disable=not progress, leave=False)
     try:
-        for i in bar:
-            results.append(run_episode(policy, env, seed + i, keep_trajectory=keep_first_trajectory and i == 0))
-            bar.set_postfix(xi=f"{np.mean([r.xi for r in results]):.4f}")
+        if isinstance(policy, BatchPolicy) and not keep_first_trajectory:
+            for first in range(0, episodes, BATCH_EPISODES):
+                group = list(range(seed + first, seed + min(first + BATCH_EPISODES, episodes)))
+                results.extend(run_batched_episodes(policy, env.scene, env.params, group))
+                bar.update(len(group))
+                bar.set_postfix(xi=f"{np.mean([r.xi for r in results]):.4g}")
+        else:
+            for i in bar:
+                results.append(run_episode(policy, env, seed + i, keep_trajectory=keep_first_trajectory and i == 0))
+                bar.set_postfix(xi=f"{np.mean([r.xi for r in results]):.4g}")
     except KeyboardInterrupt:
         if not results:
             raise

@@ -71,6 +71,8 @@ class BatchStepInfo:
     truncated_obs: np.ndarray | None = None
     """(K, 2, Z, X, Y) float32: those rows' final observations, from before their reset (a learner
     bootstraps from them: truncation is not part of the state). None when K = 0."""
+    refused_moves: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """(N,) how many UVs' moves were refused (obstacle or workzone edge) in the slot just played."""
 
 
 class BatchedDisasterSim:
@@ -149,7 +151,8 @@ class BatchedDisasterSim:
             self._episode_length[done] = 0
         info = BatchStepInfo(reward_efficiency=slot.reward_efficiency, reward_penalty=slot.reward_penalty,
                              slot=self._core.slot.copy(), finished=finished, truncated_rows=truncated_rows,
-                             final_data_distance_m=final_distance, truncated_obs=truncated_obs)
+                             final_data_distance_m=final_distance, truncated_obs=truncated_obs,
+                             refused_moves=np.add.reduce(slot.blocked, axis=1))
         return self._observe(), slot.reward, slot.terminated, slot.truncated, info
 
     def sample_actions(self) -> np.ndarray:

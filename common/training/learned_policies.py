@@ -3,13 +3,20 @@
 :func:`register_learned_policies` adds ``drl-disastervc``, ``impala``, ``impact`` and ``ca2c`` to the
 evaluation registry; each loads a checkpoint written by the trainer or the learner service and samples
 its actions from the trained stochastic policy with the episode's seed (``--policy-option greedy=true``
-takes the most likely action of every UV's every component instead; see
-:mod:`disastervc.common.training.evaluation` for why sampling is the default).
+takes the most likely action of every UV's every component instead). :func:`evaluate_actor_policy` is
+how both trainers score the policy they end with, by the same protocol as ``dvc-eval``.
+
+Why sampled by default: the paper's policy is a product of independent categoricals per UV and
+component (section 4.1.1), and its argmax can be a joint action the policy almost never takes: a
+distance component at (0.3, 0.175, 0.175, 0.175, 0.175) puts 70% on flying, yet its mode hovers. On the
+tiny scene a trained CA2C policy collected zeta 0.72 sampled and 0.42 greedy; a DRL-DisasterVC policy
+0.6 against 0.08 (hover over the start). Sampling with the episode's seed is reproducible: the same
+weights, seed and episodes give the same numbers.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +25,7 @@ import torch
 
 from disastervc.common.algos.config import ALGO_NAMES
 from disastervc.common.algos.policy import ActorPolicy
+from disastervc.common.evaluation.evaluate import EvalResult, evaluate
 from disastervc.common.evaluation.registry import POLICY_FACTORIES, PolicyError, register_policy
 from disastervc.common.sim.env import DisasterSimEnv
 from disastervc.common.sim.scene import Scene
@@ -33,23 +41,37 @@ class LearnedPolicy:
         self.greedy = greedy
         self.source = source
         self.generator = torch.Generator().manual_seed(0)
+        self.generators: list[torch.Generator] = []
+        self.scene_name = "?"
         self._fits_checked = False
 
     def reset(self, scene: Scene, params: Any, seed: int) -> None:
         self.generator.manual_seed(int(seed))
+        self.scene_name = scene.name
 
     def act(self, obs: np.ndarray, env: DisasterSimEnv) -> np.ndarray:
         if not self._fits_checked:
-            self._check_fits(obs, env)
+            self._check_fits(obs.shape, [int(n) for n in env.action_space.nvec], env.scene.name)
         actions, _ = self.policy.act(obs[None], self.generator, greedy=self.greedy)
         return actions[0]
 
-    def _check_fits(self, obs: np.ndarray, env: DisasterSimEnv) -> None:
+    def reset_batch(self, scene: Scene, params: Any, seeds: Sequence[int]) -> None:
+        """One generator per episode, seeded as :meth:`reset` seeds the one of a single episode."""
+        self.generators = [torch.Generator().manual_seed(int(seed)) for seed in seeds]
+        self.scene_name = scene.name
+
+    def act_batch(self, obs: np.ndarray, action_nvec: Sequence[int]) -> np.ndarray:
+        if not self._fits_checked:
+            self._check_fits(obs.shape[1:], action_nvec, self.scene_name)
+        actions, _ = self.policy.act(obs, self.generators, greedy=self.greedy)
+        return actions
+
+    def _check_fits(self, obs_shape: Sequence[int], action_nvec: Sequence[int], scene_name: str) -> None:
         trained = (self.policy.obs_shape, self.policy.action_dims * self.policy.n_uvs)
-        given = (tuple(obs.shape), tuple(int(n) for n in env.action_space.nvec))
+        given = (tuple(int(n) for n in obs_shape), tuple(int(n) for n in action_nvec))
         if given != trained:
             raise PolicyError(f"{self.source} was trained on observations {trained[0]} and actions {trained[1]}, "
-                              f"but scene {env.scene.name!r} with these --param gives {given[0]} and {given[1]}: "
+                              f"but scene {scene_name!r} with these --param gives {given[0]} and {given[1]}: "
                               f"evaluate it on the scene and --param it was trained with")
         self._fits_checked = True
 
@@ -85,3 +107,17 @@ def register_learned_policies() -> None:
         if name not in POLICY_FACTORIES:
             register_policy(name, _builder(name), needs_checkpoint=True,
                             description=f"{name} from a checkpoint, sampled actions")
+
+
+def evaluate_actor_policy(policy: ActorPolicy, scene: Scene, episodes: int, params: Mapping[str, Any],
+                          seed: int = 0, greedy: bool = False, algo: str = "trained") -> EvalResult:
+    """``episodes`` episodes of ``policy`` on ``scene`` (``params``: SimParams overrides) by the protocol of
+    :func:`~disastervc.common.evaluation.evaluate.evaluate`: episode i samples with seed ``seed + i``.
+
+    All or nothing, as a trainer's summary needs it: a Ctrl-C during the episodes raises KeyboardInterrupt
+    (``dvc-eval`` keeps a partial evaluation instead)."""
+    result = evaluate(lambda: LearnedPolicy(policy, greedy=greedy), scene, episodes, seed=seed, params=params,
+                      progress=False, algo=algo)
+    if result.interrupted:
+        raise KeyboardInterrupt
+    return result

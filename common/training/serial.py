@@ -23,7 +23,7 @@ from disastervc.common.sim.scene import load_scene
 from disastervc.common.training.checkpoint import load_latest_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
-from disastervc.common.training.evaluation import evaluate_policy
+from disastervc.common.training.learned_policies import evaluate_actor_policy
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
@@ -212,7 +212,6 @@ class SerialTrainer:
     def _evaluate(self) -> dict[str, float]:
         if self.config.eval_episodes == 0:
             return {}
-        # sampled with a fixed seed, not argmax: see disastervc.common.training.evaluation
-        policy = self.workers[0].policy
-        return evaluate_policy(policy, self.scene, self.config.eval_episodes, self.config.sim_params,
-                               greedy=False, seed=self.config.seed)
+        # sampled with the episode's seed, not argmax: see disastervc.common.training.learned_policies
+        return evaluate_actor_policy(self.workers[0].policy, self.scene, self.config.eval_episodes,
+                                     self.config.sim_params, seed=self.config.seed, algo=self.config.algo).means()

@@ -27,7 +27,7 @@ from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.metrics import MetricsRegistry, write_file_sd
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
 from disastervc.common.training.config import TrainConfig
-from disastervc.common.training.evaluation import evaluate_policy
+from disastervc.common.training.learned_policies import evaluate_actor_policy
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.summary import evaluation_record
 from disastervc.common.wire.security import write_signing_key
@@ -359,8 +359,9 @@ class ClusterRun:
                                   "weight_version": int(counters["weight_version"]), "checkpoint": str(path)}
         if self.train.eval_episodes > 0:
             policy = ActorPolicy.from_checkpoint(document["learner"])
-            evaluation = evaluate_policy(policy, load_scene(self.train.scene), self.train.eval_episodes,
-                                         self.train.sim_params)
+            evaluation = evaluate_actor_policy(policy, load_scene(self.train.scene), self.train.eval_episodes,
+                                               self.train.sim_params, seed=self.train.seed,
+                                               algo=self.train.algo).means()
             result.update(evaluation)
             result["evaluation"] = evaluation_record(evaluation, self.train.eval_episodes)
         return result
