@@ -57,10 +57,13 @@ run: install
 	$(BIN)/dvc-cluster up --actors 2 --scene city-earthquake --total-env-steps $(MAIN_STEPS) --run-dir runs/main --overwrite
 
 # A bounded fault-injection run: kill -9 an actor, the learner and the replay in turn while training, SIGTERM
-# the replay, then flood it with 100,000 batch requests from a second identity.
+# the replay, then flood it with 100,000 batch requests from a second identity; then a second run whose
+# coordinator is killed with SIGKILL, checking that none of its services is alive 10 s later.
 chaos: install
 	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 80000 --run-dir runs/chaos --overwrite --eval-episodes 1 \
 		--warmup-s 15 --interval-s 15 --kill actor0 --kill learner --kill replay --kill replay:TERM --kill flood
+	$(BIN)/dvc-cluster chaos --scene tiny --total-env-steps 1000000 --run-dir runs/chaos-coordinator --overwrite \
+		--eval-episodes 0 --warmup-s 15 --quiet --kill coordinator
 
 lint: install
 	$(BIN)/ruff check .
