@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 import shlex
@@ -15,6 +16,9 @@ from click.testing import CliRunner
 from polling import wait_for
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from disastervc.common.algos.learner import LearnerStats
+from disastervc.common.training.episodes import METRIC_NAMES
+from disastervc.common.training.evaluation import EVAL_METRICS
 from disastervc.common.training.summary import SUMMARY_KEYS
 from disastervc.services.coordinator.cli import main
 
@@ -79,11 +83,19 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
     assert not list((tmp_path / "main" / "metrics").glob("*.final.prom"))
     assert summary["evaluation"]["episodes"] == 1 and summary["evaluation"]["zeta"] == summary["zeta"]
     assert event_files[0] == event_files[1] > 0  # the first run's events went with it
-    # TensorBoard as from dvc-train: episodes, losses and the evaluation on the env-step axis
+    # TensorBoard as from dvc-train, under its tags: the episodes, the learner's statistics and the
+    # evaluation, every point at an env-step count the run went through (a scrape's, or the last)
     accumulator = EventAccumulator(str(tmp_path / "main" / "tb"), size_guidance={"scalars": 0})
     accumulator.Reload()
     tags = set(accumulator.Tags()["scalars"])
-    assert {"episode/zeta", "episode/xi", "loss/total_loss", "eval/zeta", "eval/xi"} <= tags, tags
+    expected = ({f"episode/{name}" for name in METRIC_NAMES} | {f"eval/{name}" for name in EVAL_METRICS}
+                | {f"learner/{field.name}" for field in dataclasses.fields(LearnerStats)})
+    assert expected <= tags, expected - tags
+    assert {tag.split("/")[0] for tag in tags} == {"episode", "eval", "learner"}, tags
+    timeline = [json.loads(line) for line in (tmp_path / "main" / "timeline.jsonl").read_text().splitlines()]
+    env_step_axis = {line["env_steps"] for line in timeline} | {summary["env_steps"]}
+    for tag in tags:
+        assert {event.step for event in accumulator.Scalars(tag)} <= env_step_axis, tag
+    assert max(e.step for e in accumulator.Scalars("learner/total_loss")) > summary["updates"]  # not updates
     assert [e.step for e in accumulator.Scalars("eval/zeta")] == [summary["env_steps"]]
     assert accumulator.Scalars("eval/zeta")[0].value == pytest.approx(summary["zeta"])
-    assert max(e.step for e in accumulator.Scalars("episode/zeta")) <= summary["env_steps"]

@@ -97,7 +97,8 @@ def config_toml() -> str:
 
 def exported_series() -> set[str]:
     """Every series name a DisasterVC process exposes: metrics the services create (found in their source,
-    by name or catalogue constant), histograms' _bucket/_sum/_count, the process collector's, and `up`."""
+    by name, catalogue constant or catalogue table), histograms' _bucket/_sum/_count, the process
+    collector's, and `up`."""
     kinds: dict[str, str] = {}
     for path in (REPO / "services").rglob("*.py"):
         for node in ast.walk(ast.parse(path.read_text())):
@@ -106,9 +107,10 @@ def exported_series() -> set[str]:
                     and isinstance(node.args[0], ast.Constant) and str(node.args[0].value).startswith("dvc_")):
                 kinds[node.args[0].value] = node.func.attr
             if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id == "catalogue":
-                spec = getattr(catalogue, node.attr, None)
-                if isinstance(spec, catalogue.MetricSpec):
-                    kinds[spec.name] = spec.kind
+                found = getattr(catalogue, node.attr, None)  # a spec, or a table of them (EPISODE_METRICS)
+                for spec in found.values() if isinstance(found, dict) else [found]:
+                    if isinstance(spec, catalogue.MetricSpec):
+                        kinds[spec.name] = spec.kind
     names = {"up"}
     for name, kind in kinds.items():
         names |= {f"{name}_bucket", f"{name}_sum", f"{name}_count"} if kind == "histogram" else {name}

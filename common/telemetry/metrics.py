@@ -71,6 +71,14 @@ EPISODE_ZETA = _spec("dvc_episode_zeta_ratio", "gauge", "Data collection ratio z
 EPISODE_SIGMA = _spec("dvc_episode_sigma_ratio", "gauge", "Data dropout ratio sigma of the last episode (eq 5).")
 EPISODE_KAPPA = _spec("dvc_episode_kappa_ratio", "gauge", "Energy used ratio kappa of the last episode.")
 EPISODE_XI = _spec("dvc_episode_xi", "gauge", "Energy efficiency xi of the last episode, Mbit per kJ (eq 7).")
+EPISODE_ENERGY = _spec("dvc_episode_energy_joules", "gauge", "Energy the UVs used in the last episode.")
+EPISODE_RETURN = _spec("dvc_episode_return", "gauge", "Undiscounted return of the last episode.")
+EPISODE_METRICS = {"zeta": EPISODE_ZETA, "sigma": EPISODE_SIGMA, "kappa": EPISODE_KAPPA, "xi": EPISODE_XI,
+                   "energy_kj": EPISODE_ENERGY, "episode_return": EPISODE_RETURN}
+"""The gauge of each finished-episode metric (``common.training.episodes.METRIC_NAMES``, the names of the
+``episode/...`` curves); a gauge holds the metric times its :data:`EPISODE_GAUGE_SCALE`."""
+EPISODE_GAUGE_SCALE = {"energy_kj": 1000.0}
+"""Gauges in base units: the energy in joules (the episode reports kJ); 1 for the others."""
 TRAJECTORIES_SENT = _spec("dvc_trajectory_batches_sent_total", "counter", "Trajectory batches an actor sent.")
 TRAJECTORIES_RECEIVED = _spec("dvc_trajectory_batches_received_total", "counter",
                               "Trajectory batches the replay accepted.")
@@ -91,6 +99,8 @@ LEARNER_TRANSITIONS = _spec("dvc_learner_transitions_total", "counter", "Transit
 LEARNER_TRANSITIONS_RATE = _spec("dvc_learner_transitions_per_second", "gauge",
                                  "Transitions consumed per second over the last reporting window.")
 LEARNER_LOSS = _spec("dvc_learner_loss", "gauge", "Last value of each loss term.", ("term",))
+LEARNER_UPDATE_STAT = _spec("dvc_learner_update_stat", "gauge",
+                            "Each statistic of the newest update (LearnerStats: losses, grad_norm, ...).", ("stat",))
 POLICY_LAG = _spec("dvc_learner_policy_lag_versions", "histogram",
                    "Learner weight version minus the behaviour weight version of consumed sequences.",
                    buckets=(0, 1, 2, 3, 5, 8, 13, 21, 34, 55))
@@ -105,10 +115,11 @@ PEERS_EXPIRED = _spec("dvc_peer_expired_total", "counter", "Peers declared dead 
 
 CATALOGUE: dict[str, MetricSpec[Any]] = {
     spec.name: spec for spec in (
-        ENV_STEPS, EPISODES, EPISODE_ZETA, EPISODE_SIGMA, EPISODE_KAPPA, EPISODE_XI, TRAJECTORIES_SENT,
+        ENV_STEPS, EPISODES, EPISODE_ZETA, EPISODE_SIGMA, EPISODE_KAPPA, EPISODE_XI, EPISODE_ENERGY, EPISODE_RETURN,
+        TRAJECTORIES_SENT,
         TRAJECTORIES_RECEIVED, TRAJECTORIES_REJECTED, TRAJECTORIES_DROPPED, MESSAGES_REJECTED, REPLAY_STORED,
         REPLAY_OCCUPANCY, REPLAY_USES, LEARNER_UPDATES, LEARNER_TRANSITIONS, LEARNER_TRANSITIONS_RATE,
-        LEARNER_LOSS, POLICY_LAG, WEIGHT_VERSION, WEIGHTS_PUBLISHED, WEIGHT_BROADCAST_LATENCY,
+        LEARNER_LOSS, LEARNER_UPDATE_STAT, POLICY_LAG, WEIGHT_VERSION, WEIGHTS_PUBLISHED, WEIGHT_BROADCAST_LATENCY,
         PROCESS_RESTARTS, PEERS_EXPIRED,
     )
 }

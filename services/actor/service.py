@@ -78,9 +78,7 @@ class ActorService:
         label = str(self.actor_id)
         self.m_env_steps = metrics.create(catalogue.ENV_STEPS)
         self.m_episodes = metrics.create(catalogue.EPISODES)
-        self.m_episode = {name: metrics.create(spec) for name, spec in (
-            ("zeta", catalogue.EPISODE_ZETA), ("sigma", catalogue.EPISODE_SIGMA),
-            ("kappa", catalogue.EPISODE_KAPPA), ("xi", catalogue.EPISODE_XI))}
+        self.m_episode = {name: metrics.create(spec) for name, spec in catalogue.EPISODE_METRICS.items()}
         self.m_sent = metrics.create(catalogue.TRAJECTORIES_SENT)
         self.m_dropped = metrics.create(catalogue.TRAJECTORIES_DROPPED)
         self.m_version = metrics.create(catalogue.WEIGHT_VERSION).labels(actor=label)
@@ -184,7 +182,7 @@ class ActorService:
         for episode in finished:
             self.m_episodes.inc()
             for name, gauge in self.m_episode.items():
-                gauge.set(getattr(episode, name))
+                gauge.set(getattr(episode, name) * catalogue.EPISODE_GAUGE_SCALE.get(name, 1.0))
 
     def _next_seq(self) -> int:
         self.seq += 1

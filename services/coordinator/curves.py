@@ -1,36 +1,41 @@
-"""TensorBoard curves of a cluster run, as ``dvc-train`` writes them: on the env-step axis, the
-finished episodes' metrics (``episode/zeta`` ...), the learner's loss terms beside them (``loss/...``,
-from its /metrics), and the final evaluation (``eval/zeta`` ...).
+"""TensorBoard curves of a cluster run, as ``dvc-train`` writes them and under the same tags, all on the
+env-step axis: the finished episodes' metrics (``episode/zeta`` ...: the mean of the latest
+:data:`EPISODE_WINDOW` episodes reported, as dvc-train averages its latest 20), the learner's statistics
+of its newest update beside them (``learner/total_loss``, ``learner/grad_norm`` ..., from its /metrics)
+and the final evaluation (``eval/zeta`` ...).
 
-The coordinator writes them into RUN_DIR/tb/ next to the learner's own event files (``learner/*`` on
-its update axis), so ``tensorboard --logdir runs/`` shows one run with all of them.
+The coordinator is the only process that knows the run's env steps, so it writes them all into RUN_DIR/tb/
+(the learner writes no event files), and ``tensorboard --logdir runs/`` shows one run with all of them.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from pathlib import Path
 from typing import Any
 
+from disastervc.common.telemetry.metrics import LEARNER_UPDATE_STAT, LEARNER_UPDATES
 from disastervc.common.training.evaluation import EVAL_METRICS
 from disastervc.common.training.scalars import ScalarWriter
-from disastervc.services.coordinator.scrape import parse_samples
+from disastervc.services.coordinator.scrape import parse_samples, total
 
-LOSS_METRIC = "dvc_learner_loss"
-
-
-def episode_means(reports: dict[str, dict[str, float]]) -> dict[str, float]:
-    """The mean of each metric over the processes that finished an episode since the last scrape."""
-    names = sorted({name for report in reports.values() for name in report})
-    return {name: sum(r[name] for r in reports.values() if name in r) / sum(name in r for r in reports.values())
-            for name in names}
+EPISODE_WINDOW = 20
+"""Episode reports the ``episode/...`` curves average over (dvc-train's EpisodeTracker window)."""
 
 
-def loss_terms(learner_metrics_text: str | None) -> dict[str, float]:
-    """The learner's latest loss terms (its ``dvc_learner_loss{term=...}`` gauges)."""
+def window_means(reports: deque[dict[str, float]]) -> dict[str, float]:
+    """The mean of each metric over the reports that carry it."""
+    names = sorted({name for report in reports for name in report})
+    return {name: sum(r[name] for r in reports if name in r) / sum(name in r for r in reports) for name in names}
+
+
+def learner_stats(learner_metrics_text: str | None) -> tuple[int, dict[str, float]]:
+    """The learner's update count and the statistics of its newest update (``dvc_learner_update_stat``)."""
     if not learner_metrics_text:
-        return {}
-    samples = parse_samples(learner_metrics_text).get(LOSS_METRIC, [])
-    return {labels["term"]: value for labels, value in samples if "term" in labels}
+        return 0, {}
+    samples = parse_samples(learner_metrics_text)
+    stats = {labels["stat"]: value for labels, value in samples.get(LEARNER_UPDATE_STAT.name, []) if "stat" in labels}
+    return int(total(samples, LEARNER_UPDATES.name)), stats
 
 
 class ClusterCurves:
@@ -39,13 +44,20 @@ class ClusterCurves:
     def __init__(self, tb_folder: Path) -> None:
         self.tb_folder = tb_folder
         self._scalars = ScalarWriter(tb_folder)
-        self._last_loss_step = -1
+        self._recent: deque[dict[str, float]] = deque(maxlen=EPISODE_WINDOW)
+        self._last_updates = 0
+        self._last_learner_step = -1
 
     def add(self, env_steps: int, reports: dict[str, dict[str, float]], learner_metrics_text: str | None) -> None:
-        self._scalars.add_many("episode", episode_means(reports), env_steps)
-        if env_steps > self._last_loss_step:  # the same losses again while no env step was taken
-            self._scalars.add_many("loss", loss_terms(learner_metrics_text), env_steps)
-            self._last_loss_step = env_steps
+        """One scrape: ``reports`` are the episodes finished since the previous one (one per process)."""
+        if reports:
+            self._recent.extend(reports.values())
+            self._scalars.add_many("episode", window_means(self._recent), env_steps)
+        updates, stats = learner_stats(learner_metrics_text)
+        # only a new update's statistics, once per env step (a restarted learner counts on from its checkpoint)
+        if stats and updates != self._last_updates and env_steps > self._last_learner_step:
+            self._scalars.add_many("learner", stats, env_steps)
+            self._last_updates, self._last_learner_step = updates, env_steps
 
     def close(self) -> None:
         self._scalars.close()

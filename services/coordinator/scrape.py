@@ -9,11 +9,12 @@ from dataclasses import dataclass, field
 
 from prometheus_client.parser import text_string_to_metric_families
 
+from disastervc.common.telemetry.metrics import EPISODE_GAUGE_SCALE, EPISODE_METRICS
+
 Samples = dict[str, list[tuple[dict[str, str], float]]]
 UNSENT_AT_STOP = "unsent_at_stop"
 """Batches an actor made but did not send because the stop came first (dropped, reason "stopped")."""
-EPISODE_GAUGES = {"zeta": "dvc_episode_zeta_ratio", "sigma": "dvc_episode_sigma_ratio",
-                  "kappa": "dvc_episode_kappa_ratio", "xi": "dvc_episode_xi"}
+EPISODE_GAUGES = {name: spec.name for name, spec in EPISODE_METRICS.items()}
 
 
 def scrape_text(host: str, port: int, timeout_s: float = 2.0) -> str | None:
@@ -91,7 +92,8 @@ class ClusterView:
         episodes = total(samples, "dvc_episodes_total")
         if episodes <= 0 or episodes == episodes_before:
             return None
-        report = {key: total(samples, name) for key, name in EPISODE_GAUGES.items() if name in samples}
+        report = {key: total(samples, name) / EPISODE_GAUGE_SCALE.get(key, 1.0)
+                  for key, name in EPISODE_GAUGES.items() if name in samples}
         self.latest_episode.update(report)
         return report
 

@@ -25,7 +25,7 @@ from disastervc.services.runtime import StopSignal, binding_endpoints, load_sett
               help="Step envs inside the learner (synchronous A2C: ca2c's classical form; no actors or replay).")
 def main(config_file: Path | None, metrics_port: int | None, log_file: Path | None, synchronous: bool,
          device: str | None, resume: bool | None, checkpoint_every_updates: int | None, **flags: Any) -> None:
-    """Update on batches from the replay; publish versioned weights; checkpoint; write TensorBoard scalars."""
+    """Update on batches from the replay; publish versioned weights; checkpoint; serve update statistics."""
     train_flags, cluster_flags = split_flags(flags)
     train_flags.update(device=device, resume=resume, checkpoint_every_updates=checkpoint_every_updates)
     settings = load_settings(config_file, train_flags, cluster_flags)

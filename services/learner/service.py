@@ -1,7 +1,9 @@
 """The learner process: asks the replay for batches (DEALER), updates the pure Learner, publishes
 versioned weights (PUB) every t_sync updates and re-publishes the latest for late joiners, syncs the
-target every t_tar (inside Learner), checkpoints every N updates and at shutdown, writes TensorBoard
-scalars, and resumes from its newest checkpoint.
+target every t_tar (inside Learner), checkpoints every N updates and at shutdown, and resumes from its
+newest checkpoint. Each statistic of its newest update is a gauge (``dvc_learner_update_stat{stat=...}``):
+``dvc-cluster up`` writes them into TensorBoard as ``learner/...`` on the run's env-step axis, which only
+the coordinator knows (the curves of ``dvc-train``), so the learner writes no event files itself.
 
 ``ca2c`` is synchronous advantage actor-critic: with ``synchronous=True`` the learner steps its own
 envs with the current weights and updates on each fresh batch (no actors, no replay).
@@ -37,7 +39,7 @@ from disastervc.common.training.checkpoint import load_latest_checkpoint, save_c
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
-from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
+from disastervc.common.training.scalars import stats_to_dict
 from disastervc.common.wire.bounds import bounds_for_run, with_frame_cap
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_repeat_schema, batch_schema
@@ -91,7 +93,7 @@ class HeldBatches:
 
 
 class LearnerService:
-    """Owns the sockets, checkpoints and scalars around one pure Learner."""
+    """Owns the sockets, checkpoints and metrics around one pure Learner."""
 
     def __init__(self, train: TrainConfig, cluster: ClusterConfig, metrics: MetricsRegistry,
                  synchronous: bool = False) -> None:
@@ -141,6 +143,7 @@ class LearnerService:
         self.m_transitions = metrics.create(catalogue.LEARNER_TRANSITIONS)
         self.m_rate = metrics.create(catalogue.LEARNER_TRANSITIONS_RATE)
         self.m_loss = metrics.create(catalogue.LEARNER_LOSS)
+        self.m_stats = metrics.create(catalogue.LEARNER_UPDATE_STAT)
         self.m_lag = metrics.create(catalogue.POLICY_LAG)
         self.m_published = metrics.create(catalogue.WEIGHTS_PUBLISHED)
         self.m_version = metrics.gauge("dvc_learner_weight_version", "Newest weight version published.")
@@ -154,9 +157,7 @@ class LearnerService:
                                          "Updates not made: the loss or gradient norm was not finite.")
         self.m_env_steps = metrics.create(catalogue.ENV_STEPS)  # synchronous mode only
         self.m_episodes = metrics.create(catalogue.EPISODES)
-        self.m_episode = {name: metrics.create(spec) for name, spec in (
-            ("zeta", catalogue.EPISODE_ZETA), ("sigma", catalogue.EPISODE_SIGMA),
-            ("kappa", catalogue.EPISODE_KAPPA), ("xi", catalogue.EPISODE_XI))}
+        self.m_episode = {name: metrics.create(spec) for name, spec in catalogue.EPISODE_METRICS.items()}
 
     def _resume(self) -> None:
         found = load_latest_checkpoint(self.run_dir / "checkpoints", map_location=self.train.device)
@@ -260,21 +261,20 @@ class LearnerService:
         self._publish(*self.latest)
         log.info("learner %s on %s: weights on %s, batches from %s, update %d", self.algo.name,
                  self.train.device, self.cluster.weights, self.cluster.batches, self.learner.updates)
-        with ScalarWriter(self.run_dir / "tb") as scalars:
-            try:
-                if self.synchronous:
-                    self._run_synchronous(stop, scalars)
-                else:
-                    self._run_from_replay(stop, scalars)
-            finally:
-                self.checkpoint()
-                self.pub.close(linger=0)
-                if self.dealer is not None:
-                    self.dealer.close(linger=0)
-                stop_authenticator(self.authenticator)  # after the server socket it guards
-                self.authenticator = None
+        try:
+            if self.synchronous:
+                self._run_synchronous(stop)
+            else:
+                self._run_from_replay(stop)
+        finally:
+            self.checkpoint()
+            self.pub.close(linger=0)
+            if self.dealer is not None:
+                self.dealer.close(linger=0)
+            stop_authenticator(self.authenticator)  # after the server socket it guards
+            self.authenticator = None
 
-    def _run_from_replay(self, stop, scalars: ScalarWriter) -> None:  # noqa: ANN001
+    def _run_from_replay(self, stop) -> None:  # noqa: ANN001
         self._open_dealer()
         heartbeat = Heartbeat.from_config(self.cluster.sockets)
         window_started, window_transitions = time.perf_counter(), 0
@@ -292,14 +292,14 @@ class LearnerService:
                 continue
             heartbeat.beat()
             batch, first_use = received
-            self._update(batch, scalars, first_use)
+            self._update(batch, first_use)
             window_transitions += batch.n_transitions
             elapsed = time.perf_counter() - window_started
             if elapsed >= 5.0:
                 self.m_rate.set(window_transitions / elapsed)
                 window_started, window_transitions = time.perf_counter(), 0
 
-    def _run_synchronous(self, stop, scalars: ScalarWriter) -> None:  # noqa: ANN001
+    def _run_synchronous(self, stop) -> None:  # noqa: ANN001
         envs = BatchedDisasterSim(self.scene, n_envs=self.algo.sequences_per_batch, **self.train.sim_params)
         policy = ActorPolicy(self.obs_shape, self.n_uvs, self.action_dims, self.algo)
         policy.load_weights(*self.latest)
@@ -309,7 +309,7 @@ class LearnerService:
             self.env_steps += batch.n_transitions
             self.m_env_steps.inc(batch.n_transitions)
             self._record_episodes(finished)
-            self._update(batch, scalars)
+            self._update(batch)
             policy.load_weights(self.learner.weight_version, self.learner.weights())
 
     def _record_episodes(self, finished: list) -> None:
@@ -317,9 +317,9 @@ class LearnerService:
         for episode in finished:
             self.m_episodes.inc()
             for name, gauge in self.m_episode.items():
-                gauge.set(getattr(episode, name))
+                gauge.set(getattr(episode, name) * catalogue.EPISODE_GAUGE_SCALE.get(name, 1.0))
 
-    def _update(self, batch: TrajectoryBatch, scalars: ScalarWriter, first_use: bool = True) -> None:
+    def _update(self, batch: TrajectoryBatch, first_use: bool = True) -> None:
         started = time.perf_counter()
         skipped = self.learner.skipped_updates
         if first_use:  # the run's progress for lr_schedule: env steps learned from, over the budget
@@ -339,8 +339,8 @@ class LearnerService:
         for term in LOSS_TERMS:
             if term in stats:
                 self.m_loss.labels(term=term).set(stats[term])
-        if self.learner.updates % 10 == 0:
-            scalars.add_many("learner", stats, self.learner.updates)
+        for name, value in stats.items():
+            self.m_stats.labels(stat=name).set(value)
         self._publish_if_due()
         if self.learner.updates - self.last_checkpoint_update >= self.train.checkpoint_every_updates:
             self.checkpoint()
