@@ -96,7 +96,8 @@ def plan_processes(cluster: ClusterConfig, run_dir: Path, synchronous: bool) -> 
     planned: list[PlannedProcess] = []
     next_actor = 0
     for host in cluster.hosts:
-        names = [s for s in ("replay", "learner") if s in host.services and not (synchronous and s == "replay")]
+        names: list[str] = [s for s in ("replay", "learner")
+                            if s in host.services and not (synchronous and s == "replay")]
         if not synchronous:
             names += [f"actor{next_actor + k}" for k in range(host.actors)]
             next_actor += host.actors
