@@ -15,7 +15,7 @@ from disastervc.common.sim.observation import ObservationWriter
 from disastervc.common.sim.params import SimParams
 from disastervc.common.sim.scene import Scene
 
-ENERGY_TOLERANCE_KJ = 1e-9
+ENERGY_TOLERANCE_KJ = physics.ENERGY_TOLERANCE_KJ
 
 
 @dataclass
@@ -73,10 +73,16 @@ class SimCore:
         self.slot = np.zeros(n_envs, dtype=np.int64)
         self._action_weights = np.array([params.n_azimuth * params.n_distance, params.n_distance, 1])
         # a move goes at most l_max_m along an axis; the 1 m margin covers the rounding of start + move
-        self._obstacles = (physics.ObstacleColumns.build(
-            scene.obstacle_min_m, scene.obstacle_max_m, scene.workzone_m, float(self.move_length_m.max()) + 1.0)
-            if scene.obstacle_min_m.shape[0] else None)
+        obstacles = physics.ObstacleColumns.build(scene.obstacle_min_m, scene.obstacle_max_m, scene.workzone_m,
+                                                  float(self.move_length_m.max()) + 1.0)
         self._poi_axes_m = np.ascontiguousarray(scene.poi_position_m.T)
+        # what physics.step_envs reads besides the state, in its order
+        self._fixed = (self._action_weights, self.move_displacement_m, self.move_length_m,
+                       np.ascontiguousarray(scene.workzone_m, dtype=np.float64), obstacles.box_min, obstacles.box_max,
+                       obstacles.column_m, obstacles.last, obstacles.boxes,
+                       np.ascontiguousarray(scene.poi_position_m, dtype=np.float64),
+                       np.ascontiguousarray(scene.poi_data_mbit, dtype=np.float64))
+        self._constants = (physics.slot_constants(params), physics.channel_constants(params))
         self._kappa = np.zeros(n_envs)  # eq 6 on the current state: step computes it for eq 9 anyway
         self.reset(np.ones(n_envs, dtype=bool))
 
@@ -103,65 +109,30 @@ class SimCore:
         made (the UV hovers, collects the whole slot, and is penalised). A UV that cannot pay for its
         slot is depleted: it stays, collects nothing more, and is penalised once.
         """
-        p = self.params
-        move = self.action_index(actions)
-        target = self.uv_position_m + self.move_displacement_m[move]
-        length = self.move_length_m[move]
-        refused = ~physics.inside_workzone(target, self.scene.workzone_m)
-        if self._obstacles is not None:
-            refused |= self._obstacles.hits(self.uv_position_m, target)
-        alive = ~self.uv_depleted
-        blocked = refused & (length > 0.0) & alive
-        flown_m = np.where(refused, 0.0, length)
-        collect_s = p.tau_s - flown_m / p.speed_mps
-        cost_kj = p.beta1_kj_per_m * flown_m + p.beta2_kj_per_s * collect_s
-        newly_depleted = alive & (self.uv_energy_kj + ENERGY_TOLERANCE_KJ < cost_kj)
-        self.uv_depleted |= newly_depleted
-        active = alive & ~newly_depleted
-        spent_kj = np.where(active, cost_kj, 0.0)
-        self.uv_energy_kj -= spent_kj
-        self.uv_energy_used_kj += spent_kj
-        np.copyto(self.uv_position_m, target, where=(active & ~refused)[..., None])
-
-        collected, dropped = physics.collect_all_uvs(
-            self.uv_position_m, collect_s, active, self.scene.poi_position_m, self.poi_remaining_mbit,
-            self.poi_collected_mbit, self.poi_dropped_mbit, p, self._poi_axes_m)
-
-        self._kappa = kappa_t = physics.jain_index(self.poi_collected_mbit / self.scene.poi_data_mbit)
-        efficiency = self._efficiency_term(collected, dropped, spent_kj) * kappa_t
-        penalty = p.penalty * (np.add.reduce(blocked, axis=1) + np.add.reduce(newly_depleted, axis=1))
-        self.slot += 1
-        terminated = np.logical_and.reduce(self.uv_depleted, axis=1)
-        truncated = (self.slot >= p.T) & ~terminated
-        return SlotResult(reward=efficiency - penalty, reward_efficiency=efficiency, reward_penalty=penalty,
-                          collected_mbit=collected, dropped_mbit=dropped, energy_kj=spent_kj, blocked=blocked,
-                          newly_depleted=newly_depleted, terminated=terminated, truncated=truncated)
-
-    @staticmethod
-    def _efficiency_term(collected: np.ndarray, dropped: np.ndarray, energy: np.ndarray) -> np.ndarray:
-        """(1/U) sum_u d_t^u / e_t^u * (1 - d_t-^u / (d_t^u + d_t-^u)) of eq 9; a UV that spent no
-        energy or moved no data contributes 0."""
-        moved = collected + dropped
-        paid, moving = energy > 0, moved > 0
-        per_uv = np.where(paid & moving, collected / np.where(paid, energy, 1.0)
-                          * (1.0 - dropped / np.where(moving, moved, 1.0)), 0.0)
-        return np.add.reduce(per_uv, axis=1) / per_uv.shape[1]  # what .mean(axis=1) computes
+        shape_nu = (self.n_envs, self.n_uvs)
+        rows = [np.empty(self.n_envs) for _ in range(3)]
+        per_uv = [np.empty(shape_nu) for _ in range(3)]
+        flags = [np.empty(shape_nu, dtype=bool) for _ in range(2)]
+        ends = [np.empty(self.n_envs, dtype=bool) for _ in range(2)]
+        self._kappa = kappa_t = np.empty(self.n_envs)  # a new array: metrics() handed out the old one
+        physics.step_envs(np.asarray(actions, dtype=np.int64), *self._fixed, self.uv_position_m, self.uv_energy_kj,
+                          self.uv_energy_used_kj, self.uv_depleted, self.poi_remaining_mbit, self.poi_collected_mbit,
+                          self.poi_dropped_mbit, self.slot, *self._constants, *rows, *per_uv, *flags, *ends, kappa_t)
+        reward, efficiency, penalty = rows
+        collected, dropped, spent_kj = per_uv
+        return SlotResult(reward=reward, reward_efficiency=efficiency, reward_penalty=penalty,
+                          collected_mbit=collected, dropped_mbit=dropped, energy_kj=spent_kj, blocked=flags[0],
+                          newly_depleted=flags[1], terminated=ends[0], truncated=ends[1])
 
     def metrics(self) -> EpisodeMetrics:
         """Eqs 4-7 on the episode so far: zeta, sigma, kappa (Jain over collected fractions), xi.
 
         kappa is the one ``step`` computed for eq 9 (``reset`` zeroes it), so code that writes into
         ``poi_collected_mbit`` directly gets the kappa of the last step."""
-        collected = np.add.reduce(self.poi_collected_mbit, axis=1)
-        dropped = np.add.reduce(self.poi_dropped_mbit, axis=1)
-        moved = collected + dropped
-        energy = np.add.reduce(self.uv_energy_used_kj, axis=1)
-        zeta = collected / self.total_data_mbit
-        moving, paid = moved > 0, energy > 0
-        sigma = np.where(moving, dropped / np.where(moving, moved, 1.0), 0.0)
+        collected, dropped, energy, zeta, sigma, xi = (np.empty(self.n_envs) for _ in range(6))
         kappa = self._kappa
-        numerator = zeta * self.total_data_mbit * (1.0 - sigma) * kappa
-        xi = np.where(paid, numerator / np.where(paid, energy, 1.0), 0.0)
+        physics.episode_metrics(self.poi_collected_mbit, self.poi_dropped_mbit, self.uv_energy_used_kj,
+                                self.total_data_mbit, kappa, collected, dropped, energy, zeta, sigma, xi)
         return EpisodeMetrics(zeta=zeta, sigma=sigma, kappa=kappa, xi=xi, energy_kj=energy,
                               collected_mbit=collected, dropped_mbit=dropped)
 

@@ -23,9 +23,11 @@ two UVs gave a bit-identical observation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
+from numba import njit
 
 from disastervc.common.sim.scene import Scene
 
@@ -107,7 +109,6 @@ class ObservationWriter:
         nz, nx, ny = self.shape_zxy
         self._cube_high = np.array([nx - 1, ny - 1, nz - 1])
         self._cube_stride = np.array([ny, 1, nx * ny])  # flat = (iz * nx + ix) * ny + iy
-        self._layout: _Layout | None = None
         self.forget()
 
     @property
@@ -119,12 +120,14 @@ class ObservationWriter:
         self._target: np.ndarray | None = None
         self._uv_cubes: np.ndarray | None = None  # (N, U) cubes the UVs were in
         self._uv_bins: np.ndarray | None = None  # (N, U) their bins (the empty bin if no PoI there)
-        self._poi_sums: np.ndarray | None = None  # (N * M,) channel 1 of the PoI cubes as written
+        self._poi_sums: np.ndarray | None = None  # (N, M) channel 1 of the PoI cubes as written
 
     def uv_cubes(self, uv_position_m: np.ndarray) -> np.ndarray:
         """:func:`cube_index` of the UV positions (N, U, 3) -> (N, U)."""
-        index = (uv_position_m // CUBE_M).astype(np.int64)
-        return np.minimum(np.maximum(index, 0), self._cube_high) @ self._cube_stride
+        positions = np.ascontiguousarray(uv_position_m, dtype=np.float64)
+        cubes = np.empty(positions.shape[:-1], dtype=np.int64)
+        _uv_cubes(positions.reshape(-1, 3), self._cube_high, self._cube_stride, cubes.reshape(-1))
+        return cubes
 
     def write(self, out: np.ndarray, uv_position_m: np.ndarray, uv_energy_fraction: np.ndarray,
               poi_remaining_mbit: np.ndarray) -> None:
@@ -133,38 +136,20 @@ class ObservationWriter:
         if not out.flags.c_contiguous:  # reshape(-1) would be a copy
             self.write_dense(out, uv_position_m, uv_energy_fraction, poi_remaining_mbit)
             return
-        layout = self._layout_for(n_envs, n_uvs)
-        flat = out.reshape(-1)
-        cubes = self.uv_cubes(uv_position_m)
-        if out is not self._target or self._uv_cubes is None or self._uv_cubes.shape != cubes.shape:
+        fresh = out is not self._target or self._uv_cubes is None or self._uv_cubes.shape != (n_envs, n_uvs)
+        if fresh:
             self.forget()
             out.reshape(n_envs, 2, self.cells)[:, 0] = self.static_channel0
             out.reshape(n_envs, 2, self.cells)[:, 1] = 0.0
-        same = cubes[:, :, None] == cubes[:, None, :]  # (N, U, U): UVs sharing a cube
-        # channel 0: static part, plus the markers of the UVs in the cube (distinct powers of two: exact)
-        if self._uv_cubes is not None:
-            flat[self._uv_cubes + layout.channel0] = self.static_channel0[self._uv_cubes]
-        flat[cubes + layout.channel0] = self.static_channel0[cubes] + same @ layout.markers
-        # channel 1: one bincount over (PoI slots, one bin per UV cube without PoIs, an empty bin), fed
-        # in the dense encoding's order (PoIs by index, then UVs by index), so the float sums are equal
-        slot = self._cube_slot[cubes]
-        poi_cube = slot >= 0
-        bins = np.where(poi_cube, slot, layout.n_slots + same.argmax(axis=-1)) + layout.env_bins
-        sums = np.bincount(np.concatenate([layout.poi_bins, bins.reshape(-1)]),
-                           weights=np.concatenate([(poi_remaining_mbit / self.poi_initial_mbit).reshape(-1),
-                                                   uv_energy_fraction.reshape(-1)]),
-                           minlength=layout.n_bins)
-        poi_sums = sums[layout.poi_sums]
-        if self._poi_sums is None:
-            flat[layout.poi_targets] = poi_sums
-        else:
-            changed = np.flatnonzero(poi_sums != self._poi_sums)
-            flat[layout.poi_targets[changed]] = poi_sums[changed]
-        if self._uv_bins is not None:  # the cubes just left: their PoI sum now, or 0
-            flat[self._uv_cubes + layout.channel1] = sums[self._uv_bins]
-        flat[cubes + layout.channel1] = sums[bins]
-        self._target, self._uv_cubes, self._poi_sums = out, cubes, poi_sums
-        self._uv_bins = np.where(poi_cube, bins, layout.empty_bins)
+            self._uv_cubes = np.zeros((n_envs, n_uvs), dtype=np.int64)
+            self._uv_bins = np.zeros((n_envs, n_uvs), dtype=np.int64)
+            self._poi_sums = np.zeros((n_envs, self.poi_cube_list.size))
+            self._markers = uv_markers(n_uvs)
+        _write_incremental(out.reshape(-1), fresh, uv_position_m, uv_energy_fraction, poi_remaining_mbit,
+                           self.static_channel0, self.poi_initial_mbit, self.poi_slot, self.poi_cube_list,
+                           self._cube_slot, self._cube_high, self._cube_stride, self._markers, self._uv_cubes,
+                           self._uv_bins, self._poi_sums)
+        self._target = out
 
     def write_dense(self, out: np.ndarray, uv_position_m: np.ndarray, uv_energy_fraction: np.ndarray,
                     poi_remaining_mbit: np.ndarray) -> None:
@@ -187,39 +172,74 @@ class ObservationWriter:
         if out is self._target:
             self.forget()
 
-    def _layout_for(self, n_envs: int, n_uvs: int) -> _Layout:
-        layout = self._layout
-        if layout is None or layout.n_envs != n_envs or layout.n_uvs != n_uvs:
-            layout = self._layout = _Layout.build(self, n_envs, n_uvs)
-        return layout
+
+_jit: Callable[[Callable[..., Any]], Callable[..., Any]] = njit(cache=True)
 
 
-@dataclass(frozen=True)
-class _Layout:
-    """Flat index arrays of :meth:`ObservationWriter.write` for N envs of U UVs."""
+@_jit
+def _cube_of(position_m, cube_high, cube_stride):
+    """:func:`cube_index` of one position (3,): floor division by the cube side, clipped per axis."""
+    flat = 0
+    for axis in range(3):
+        flat += min(max(np.int64(position_m[axis] // CUBE_M), 0), cube_high[axis]) * cube_stride[axis]
+    return flat
 
-    n_envs: int
-    n_uvs: int
-    n_slots: int  # M distinct PoI cubes
-    n_bins: int  # N * (M + U + 1)
-    markers: np.ndarray  # (U,) uv_markers
-    channel0: np.ndarray  # (N, 1) flat offset of each env's channel 0
-    channel1: np.ndarray  # (N, 1) same for channel 1
-    env_bins: np.ndarray  # (N, 1) first bin of each env
-    empty_bins: np.ndarray  # (N, 1) each env's bin that nothing is added to
-    poi_bins: np.ndarray  # (N * P,) bin of each PoI of each env
-    poi_targets: np.ndarray  # (N * M,) flat index of each env's PoI cubes in channel 1
-    poi_sums: np.ndarray  # (N * M,) their bins
 
-    @classmethod
-    def build(cls, writer: ObservationWriter, n_envs: int, n_uvs: int) -> _Layout:
-        n_slots = writer.poi_cube_list.size
-        env = np.arange(n_envs)[:, None]
-        width = n_slots + n_uvs + 1
-        channel0 = env * (2 * writer.cells)
-        return cls(n_envs=n_envs, n_uvs=n_uvs, n_slots=n_slots, n_bins=n_envs * width, markers=uv_markers(n_uvs),
-                   channel0=channel0,
-                   channel1=channel0 + writer.cells, env_bins=env * width, empty_bins=env * width + width - 1,
-                   poi_bins=(writer.poi_slot[None, :] + env * width).reshape(-1),
-                   poi_targets=(writer.poi_cube_list[None, :] + channel0 + writer.cells).reshape(-1),
-                   poi_sums=(np.arange(n_slots)[None, :] + env * width).reshape(-1))
+@_jit
+def _uv_cubes(positions_m, cube_high, cube_stride, out):
+    for row in range(positions_m.shape[0]):
+        out[row] = _cube_of(positions_m[row], cube_high, cube_stride)
+
+
+@_jit
+def _write_incremental(flat, fresh, uv_position_m, uv_energy_fraction, poi_remaining_mbit, static_channel0,
+                       poi_initial_mbit, poi_slot, poi_cube_list, cube_slot, cube_high, cube_stride, markers,
+                       uv_cubes, uv_bins, poi_sums):
+    """:meth:`ObservationWriter.write` on a flat (N * 2 * cells) array that holds the last observation
+    written (or the static part and zeros, ``fresh``). ``uv_cubes``, ``uv_bins`` (N, U) and ``poi_sums``
+    (N, M) are what the last call wrote, updated here.
+
+    Channel 1 of a cube is summed in the dense encoding's order (its PoIs by index, then its UVs by
+    index) into bins: one per PoI cube (M), one per UV cube without PoIs (the first UV in it names it),
+    and an empty bin that nothing is added to, so the float sums equal :meth:`write_dense`'s."""
+    n_envs, n_uvs = uv_energy_fraction.shape
+    n_slots, cells = poi_cube_list.shape[0], static_channel0.shape[0]
+    empty_bin = n_slots + n_uvs
+    cubes = np.empty(n_uvs, dtype=np.int64)
+    bins = np.empty(n_uvs, dtype=np.int64)
+    sums = np.empty(empty_bin + 1)
+    for env in range(n_envs):
+        channel0, channel1 = env * 2 * cells, env * 2 * cells + cells
+        for uv in range(n_uvs):
+            cubes[uv] = _cube_of(uv_position_m[env, uv], cube_high, cube_stride)
+        # channel 0: static part, plus the markers of the UVs in the cube (distinct powers of two: exact)
+        if not fresh:
+            for uv in range(n_uvs):
+                flat[channel0 + uv_cubes[env, uv]] = static_channel0[uv_cubes[env, uv]]
+        for uv in range(n_uvs):
+            marked = 0.0
+            first = uv
+            for other in range(n_uvs):
+                if cubes[other] == cubes[uv]:
+                    marked += markers[other]
+                    first = min(first, other)
+            flat[channel0 + cubes[uv]] = np.float64(static_channel0[cubes[uv]]) + marked
+            slot = cube_slot[cubes[uv]]
+            bins[uv] = slot if slot >= 0 else n_slots + first
+        # channel 1: PoIs first, then UVs, each by index
+        sums[:] = 0.0
+        for poi in range(poi_slot.shape[0]):
+            sums[poi_slot[poi]] += poi_remaining_mbit[env, poi] / poi_initial_mbit[poi]
+        for uv in range(n_uvs):
+            sums[bins[uv]] += uv_energy_fraction[env, uv]
+        for slot in range(n_slots):
+            if fresh or sums[slot] != poi_sums[env, slot]:
+                flat[channel1 + poi_cube_list[slot]] = sums[slot]
+                poi_sums[env, slot] = sums[slot]
+        if not fresh:  # the cubes just left: their PoI sum now, or 0
+            for uv in range(n_uvs):
+                flat[channel1 + uv_cubes[env, uv]] = sums[uv_bins[env, uv]]
+        for uv in range(n_uvs):
+            flat[channel1 + cubes[uv]] = sums[bins[uv]]
+            uv_cubes[env, uv] = cubes[uv]
+            uv_bins[env, uv] = bins[uv] if bins[uv] < n_slots else empty_bin
