@@ -17,8 +17,8 @@ from polling import wait_for
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
 from disastervc.common.algos.learner import LearnerStats
+from disastervc.common.evaluation.evaluate import MEAN_NAMES as EVAL_METRICS
 from disastervc.common.training.episodes import METRIC_NAMES
-from disastervc.common.training.evaluation import EVAL_METRICS
 from disastervc.common.training.summary import SUMMARY_KEYS
 from disastervc.services.coordinator.cli import main
 
@@ -89,9 +89,11 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
     accumulator.Reload()
     tags = set(accumulator.Tags()["scalars"])
     expected = ({f"episode/{name}" for name in METRIC_NAMES} | {f"eval/{name}" for name in EVAL_METRICS}
+                | {f"eval_greedy/{name}" for name in EVAL_METRICS}
                 | {f"learner/{field.name}" for field in dataclasses.fields(LearnerStats)})
     assert expected <= tags, expected - tags
-    assert {tag.split("/")[0] for tag in tags} == {"episode", "eval", "learner"}, tags
+    assert {tag.split("/")[0] for tag in tags} == {"episode", "eval", "eval_greedy", "learner"}, tags
+    assert summary["evaluation_greedy"]["greedy"] is True and summary["evaluation_greedy"]["episodes"] == 1
     timeline = [json.loads(line) for line in (tmp_path / "main" / "timeline.jsonl").read_text().splitlines()]
     env_step_axis = {line["env_steps"] for line in timeline} | {summary["env_steps"]}
     for tag in tags:

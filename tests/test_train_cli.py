@@ -51,6 +51,8 @@ def test_a_second_run_into_the_same_folder_is_refused_until_told(tmp_path: Path)
     assert summary["checkpoint"] == str(run_dir.resolve() / "checkpoints" / "latest.pth")
     assert summary["evaluation"]["episodes"] == 1 and summary["evaluation"]["greedy"] is False
     assert summary["evaluation"]["zeta"] == summary["zeta"] and summary["scene"] == "tiny"
+    assert summary["evaluation_greedy"]["episodes"] == 1 and summary["evaluation_greedy"]["greedy"] is True
+    assert "greedy evaluation: zeta" in replaced.output
     assert len(list((run_dir / "tb").iterdir())) == 1, "the replaced run's TensorBoard events are gone"
 
 

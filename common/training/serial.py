@@ -7,7 +7,7 @@ from __future__ import annotations
 import json
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -58,6 +58,8 @@ class TrainSummary:
     run_dir: str = ""
     checkpoint: str | None = None
     eval_episodes: int = 0
+    evaluation_greedy: dict[str, float] = field(default_factory=dict)
+    """The same evaluation episodes with the most likely actions."""
 
     def to_dict(self) -> dict[str, Any]:
         """The keys of ``disastervc.common.training.summary.SUMMARY_KEYS`` (as dvc-cluster up writes
@@ -66,6 +68,7 @@ class TrainSummary:
                 "updates": self.updates, "episodes": self.episodes, "weight_version": self.weight_version,
                 "wall_s": self.wall_s, "stopped_by": self.stopped_by, "checkpoint": self.checkpoint,
                 **self.evaluation, "evaluation": evaluation_record(self.evaluation, self.eval_episodes),
+                "evaluation_greedy": evaluation_record(self.evaluation_greedy, self.eval_episodes, greedy=True),
                 "training_episodes": self.training_episodes}
 
 
@@ -137,17 +140,19 @@ class SerialTrainer:
             log.info("%s at %d env steps: checkpoint %s", stopped_by, self.env_steps, self._final_checkpoint())
             latest = self.run_dir.resolve() / "checkpoints" / "latest.pth"
             try:
-                evaluation = {} if cut_short else self._evaluate()
+                evaluation, greedy = ({}, {}) if cut_short else (self._evaluate(), self._evaluate(greedy=True))
             except KeyboardInterrupt:
                 log.warning("evaluation interrupted: summary.json has none")
-                evaluation = {}
+                evaluation, greedy = {}, {}
             scalars.add_many("eval", evaluation, self.env_steps)
+            scalars.add_many("eval_greedy", greedy, self.env_steps)
         summary = TrainSummary(env_steps=self.env_steps, updates=self.learner.updates,
                                episodes=self.tracker.episodes, weight_version=self.workers[0].policy.version,
                                wall_s=time.perf_counter() - started, evaluation=evaluation,
                                training_episodes=self.tracker.means(), stopped_by=stopped_by,
                                algo=self.config.algo, scene=self.config.scene, run_dir=str(self.run_dir.resolve()),
-                               checkpoint=str(latest), eval_episodes=self.config.eval_episodes)
+                               checkpoint=str(latest), eval_episodes=self.config.eval_episodes,
+                               evaluation_greedy=greedy)
         (self.run_dir / "summary.json").write_text(json.dumps(summary.to_dict(), indent=1) + "\n")
         return summary
 
@@ -209,9 +214,11 @@ class SerialTrainer:
             self._broadcast(*self.learner.publish_weights())
         return stats
 
-    def _evaluate(self) -> dict[str, float]:
+    def _evaluate(self, greedy: bool = False) -> dict[str, float]:
+        """Mean metrics of the evaluation episodes, sampled with each episode's seed (see
+        disastervc.common.training.learned_policies) or ``greedy``."""
         if self.config.eval_episodes == 0:
             return {}
-        # sampled with the episode's seed, not argmax: see disastervc.common.training.learned_policies
         return evaluate_actor_policy(self.workers[0].policy, self.scene, self.config.eval_episodes,
-                                     self.config.sim_params, seed=self.config.seed, algo=self.config.algo).means()
+                                     self.config.sim_params, seed=self.config.seed, greedy=greedy,
+                                     algo=self.config.algo).means()

@@ -7,10 +7,12 @@ from __future__ import annotations
 from typing import Any
 
 SUMMARY_KEYS = ("algo", "scene", "run_dir", "env_steps", "updates", "episodes", "weight_version", "wall_s",
-                "stopped_by", "checkpoint", "evaluation")
+                "stopped_by", "checkpoint", "evaluation", "evaluation_greedy")
 """``stopped_by``: "budget", the signal's name ("SIGINT", "SIGTERM") or "failed" (the cluster gave up on a
 process). ``checkpoint``: the run's latest.pth (None if it wrote none). ``evaluation``: see
-:func:`evaluation_record`; its mean metrics also appear at the top level."""
+:func:`evaluation_record`, with sampled actions; its mean metrics also appear at the top level.
+``evaluation_greedy``: the same episodes with each UV's most likely move (the paper does not say which
+it reports; a trained policy can score very differently under the two)."""
 
 
 TRANSPORT_KEYS = ("trajectory_batches_sent", "trajectory_batches_received", "trajectory_batches_rejected",
@@ -25,7 +27,7 @@ send them (not among the sent). ``replay_batches_lost_held``: batches a replay h
 lost with it; ``replay_batches_held_at_stop``: those the RER held at the end, not yet used b_K times."""
 
 
-def evaluation_record(metrics: dict[str, float], episodes: int) -> dict[str, Any]:
-    """``summary["evaluation"]``: how many episodes, that actions were sampled (not the argmax), and
-    their mean metrics; empty when the run did not evaluate."""
-    return {"episodes": episodes, "greedy": False, **metrics} if metrics else {}
+def evaluation_record(metrics: dict[str, float], episodes: int, greedy: bool = False) -> dict[str, Any]:
+    """``summary["evaluation"]`` (sampled actions) or ``summary["evaluation_greedy"]`` (``greedy``: the
+    argmax): how many episodes, which actions, and their mean metrics; empty when the run did not evaluate."""
+    return {"episodes": episodes, "greedy": greedy, **metrics} if metrics else {}

@@ -11,6 +11,7 @@ from typing import Any
 import click
 
 from disastervc.common.algos.config import ALGO_NAMES
+from disastervc.common.evaluation.evaluate import METRIC_NAMES
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.telemetry.logging_setup import setup_logging
@@ -105,9 +106,11 @@ def report_and_exit(result: RunResult) -> None:
     click.echo(f"run directory: {result.run_dir}")
     click.echo(f"env steps {summary['env_steps']}, updates {summary['updates']}, episodes {summary['episodes']}, "
                f"weight version {summary['weight_version']}, {summary['wall_s']} s")
-    if "zeta" in summary:
-        click.echo("evaluation: " + ", ".join(f"{k} {format_number(summary[k], 3)}"  # xi ~1e-4 must not read 0.000
-                                                     for k in ("zeta", "sigma", "kappa", "xi", "energy_kj")))
+    for label, metrics in (("evaluation", summary if "zeta" in summary else {}),
+                           ("greedy evaluation", summary.get("evaluation_greedy") or {})):
+        if metrics:
+            click.echo(f"{label}: " + ", ".join(f"{k} {format_number(metrics[k], 3)}"  # xi ~1e-4 must not read 0.000
+                                                for k in METRIC_NAMES))
     if summary["failed"]:
         click.echo(f"failed: {', '.join(summary['failed'])} (see {result.run_dir / 'logs'})", err=True)
         sys.exit(1)

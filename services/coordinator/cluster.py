@@ -305,6 +305,7 @@ class ClusterRun:
             "replay_batches_served": view.count("dvc_replay_batches_served_total"),
             "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},
             "failed": failed, "last_training_episode": view.latest_episode, "checkpoint": None, "evaluation": {},
+            "evaluation_greedy": {},
         }
         summary["processes"] = self._process_report(supervisor)
         if self.cluster.hosts:
@@ -359,9 +360,11 @@ class ClusterRun:
                                   "weight_version": int(counters["weight_version"]), "checkpoint": str(path)}
         if self.train.eval_episodes > 0:
             policy = ActorPolicy.from_checkpoint(document["learner"])
-            evaluation = evaluate_actor_policy(policy, load_scene(self.train.scene), self.train.eval_episodes,
-                                               self.train.sim_params, seed=self.train.seed,
-                                               algo=self.train.algo).means()
-            result.update(evaluation)
-            result["evaluation"] = evaluation_record(evaluation, self.train.eval_episodes)
+            scene = load_scene(self.train.scene)
+            sampled, greedy = (evaluate_actor_policy(policy, scene, self.train.eval_episodes, self.train.sim_params,
+                                                     seed=self.train.seed, greedy=mode, algo=self.train.algo).means()
+                               for mode in (False, True))
+            result.update(sampled)
+            result["evaluation"] = evaluation_record(sampled, self.train.eval_episodes)
+            result["evaluation_greedy"] = evaluation_record(greedy, self.train.eval_episodes, greedy=True)
         return result

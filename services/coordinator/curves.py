@@ -14,8 +14,8 @@ from collections import deque
 from pathlib import Path
 from typing import Any
 
+from disastervc.common.evaluation.evaluate import MEAN_NAMES as EVAL_METRICS
 from disastervc.common.telemetry.metrics import LEARNER_UPDATE_STAT, LEARNER_UPDATES
-from disastervc.common.training.evaluation import EVAL_METRICS
 from disastervc.common.training.scalars import ScalarWriter
 from disastervc.services.coordinator.scrape import parse_samples, total
 
@@ -70,8 +70,12 @@ class ClusterCurves:
 
 
 def add_evaluation(tb_folder: Path, summary: dict[str, Any]) -> None:
-    """The final evaluation's metrics at the run's last env step (none if it did not evaluate)."""
+    """The final evaluation's metrics at the run's last env step, sampled (``eval/``) and greedy
+    (``eval_greedy/``); none if it did not evaluate."""
     evaluation = {name: float(summary[name]) for name in EVAL_METRICS if name in summary}
-    if evaluation:
+    greedy = {name: float(value) for name, value in summary.get("evaluation_greedy", {}).items()
+              if name in EVAL_METRICS}
+    if evaluation or greedy:
         with ScalarWriter(tb_folder) as scalars:
             scalars.add_many("eval", evaluation, int(summary["env_steps"]))
+            scalars.add_many("eval_greedy", greedy, int(summary["env_steps"]))

@@ -10,6 +10,7 @@ import click
 
 from disastervc.common.algos.config import ALGO_NAMES
 from disastervc.common.config.loader import ConfigError
+from disastervc.common.evaluation.evaluate import METRIC_NAMES
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.sim.scene import SceneError
 from disastervc.common.training.checkpoint import CheckpointError
@@ -75,9 +76,10 @@ def main(config_file: Path | None, no_pc: bool, no_mhra: bool, heads: int | None
     click.echo(f"run directory: {Path(config.run_dir).resolve()}")
     click.echo(f"env steps {summary.env_steps}, updates {summary.updates}, episodes {summary.episodes}, "
                f"weight version {summary.weight_version}, {summary.wall_s:.0f} s")
-    if evaluation:
-        click.echo("evaluation: " + ", ".join(f"{k} {format_number(evaluation[k], 3)}"  # xi ~1e-4: not 0.000
-                                                     for k in ("zeta", "sigma", "kappa", "xi", "energy_kj")))
+    for label, metrics in (("evaluation", evaluation), ("greedy evaluation", summary.evaluation_greedy)):
+        if metrics:
+            click.echo(f"{label}: " + ", ".join(f"{k} {format_number(metrics[k], 3)}"  # xi ~1e-4: not 0.000
+                                                for k in METRIC_NAMES))
     if summary.stopped_by != "budget":
         click.echo(f"stopped by {summary.stopped_by} before the budget of {config.total_env_steps} env steps; "
                    f"--resume continues the run", err=True)
