@@ -80,6 +80,14 @@ class ClusterConfig:
     """B, the sequences one trajectory message may carry; a larger one is rejected. 0: what an actor
     steps by default (``train.envs_per_actor``, or one learner batch's sequences); raise it for actors
     started with a larger ``--envs``."""
+    intake_window_batches: int = 32
+    """Per-actor fairness of the replay's intake: the last this-many batches taken into the RER are counted
+    by actor, and an actor over its share of them gets a free slot only when no other actor's batch waits
+    (see ``intake_max_share``); 0 turns it off (ZeroMQ's per-connection fair queueing alone)."""
+    intake_max_share: float = 1.25
+    """An actor's share of ``intake_window_batches``: this times an equal share among the actors seen in the
+    window (1.25 with two actors: 20 of 32). Above it, one batch of the actor is set aside and what else it
+    sends is refused (``dvc_replay_intake_batches_total{outcome="refused"}``) while another actor's waits."""
     weights_wait_s: float = 120.0
     """How long a new actor waits for its first weights before it gives up (exit status 3)."""
     restart_budget: int = 5
@@ -134,12 +142,16 @@ class ClusterConfig:
                 raise ValueError(f"cluster.{name} must be a finite number of seconds > 0, got {value!r}")
         at_least_one = ("batch_prefetch", "actor_threads")
         for name in ("batch_prefetch", "restart_budget", "base_metrics_port", "actor_threads", "learner_threads",
-                     "max_trajectory_sequences"):
+                     "max_trajectory_sequences", "intake_window_batches"):
             value = getattr(self, name)
             minimum = 1 if name in at_least_one else 0
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise ValueError(f"cluster.{name} must be an integer >= {minimum}, got {value!r}")
 
+        share = self.intake_max_share
+        if isinstance(share, bool) or not isinstance(share, int | float) or not 1.0 <= share < math.inf:
+            raise ValueError(f"cluster.intake_max_share must be a finite number >= 1 (times an equal share of "
+                             f"the intake), got {share!r}")
         held = self.learner_held_batches
         if held is not None and (isinstance(held, bool) or not isinstance(held, int)
                                  or not 0 <= held <= MAX_HELD_BATCHES):

@@ -19,6 +19,15 @@ other request waits, so a flood cannot take batches from a learner that keeps to
 is non-blocking, and a connection whose pipe is full (it asks and does not read) loses all its requests
 instead of stalling the loop.
 
+Intake is fair per actor, not per connection (:mod:`.intake`): an actor that took more than
+``cluster.intake_max_share`` times an equal share of the last ``cluster.intake_window_batches`` batches
+gets a free slot only when no other actor's batch waits; one batch of it is set aside meanwhile and what
+else it sends is refused, counted per actor in ``dvc_replay_intake_batches_total{actor, outcome}``
+(outcome: accepted, set_aside, refused) and as a rejected trajectory (reason "over_share"). So a flooding
+actor, or one with many connections, cannot starve the others, and the intake never idles for fairness's
+sake. The actor id is the one the message carries, checked to be in range, not authenticated: under
+CURVE only holders of an actor key can send at all.
+
 A stop is orderly: the coordinator stops the replay together with the actors, and the replay reads on
 until no trajectory has come for ``cluster.stop_flush_s`` (the actors' queued batches flush into it
 while they stop). What arrives then is checked and counted as in flight at the stop
@@ -43,10 +52,11 @@ from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.wire.bounds import TrajectoryBounds, with_frame_cap
-from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.protocol import Message, ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_request_schema, trajectory_schema
 from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
+from disastervc.services.replay.intake import FairIntake
 
 log = logging.getLogger(__name__)
 DRAIN_PER_POLL = 16
@@ -88,12 +98,12 @@ class ReplayService:
     checked against; None (in-process tests with hand-made batches) checks dtypes, shapes and actions only.
     """
 
-    def __init__(self, cluster: ClusterConfig, capacity: int, max_uses: int, obs_shape: tuple[int, ...],
+    def __init__(self, cluster: ClusterConfig, capacity: int, max_uses: int, obs_shape: tuple[int, int, int, int],
                  n_action_components: int, metrics: MetricsRegistry,
                  action_dims: tuple[int, ...] | None = None, bounds: TrajectoryBounds | None = None) -> None:
         self.cluster = cluster
         self.action_dims = action_dims
-        self.obs_shape = tuple(obs_shape)
+        self.obs_shape = obs_shape
         self.n_action_components = n_action_components
         self.bounds = bounds
         # libzmq drops a peer that sends a larger frame before buffering it
@@ -113,6 +123,7 @@ class ReplayService:
         self.outstanding: Counter[bytes] = Counter()  # requests waiting, per learner connection
         self.max_outstanding = 2 * cluster.batch_prefetch  # twice what an honest learner keeps out
         self.flooders: OrderedDict[bytes, None] = OrderedDict()
+        self.intake: FairIntake[TrajectoryBatch] = FairIntake(cluster.intake_window_batches, cluster.intake_max_share)
         self.next_batch_id = 0
         limits = bounds.decode_limits(self.obs_shape, n_action_components) if bounds else None
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components, limits)
@@ -126,6 +137,10 @@ class ReplayService:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_rejected_trajectories = metrics.create(catalogue.TRAJECTORIES_REJECTED)
+        self.m_intake = metrics.counter(
+            "dvc_replay_intake_batches_total", "Valid trajectory batches by actor and outcome: accepted into the "
+            "RER, set_aside (the actor was over its share), refused (over its share with one set aside).",
+            ("actor", "outcome"))
         self.m_in_flight_at_stop = metrics.counter(
             IN_FLIGHT_AT_STOP, "Trajectory batches that reached the replay after its stop began: checked and "
             "counted, not stored (in flight at the stop, not lost).")
@@ -158,8 +173,9 @@ class ReplayService:
         while not stop.is_set():
             # while full, do not even poll the trajectories: they wait in the socket (back-pressure)
             poller = with_trajectories if self._has_room() else requests_only
-            ready = dict(poller.poll(timeout=100))
-            if self.pull in ready:
+            set_aside_fits = bool(len(self.intake)) and self._has_room()  # a set-aside batch can go in now
+            ready = dict(poller.poll(timeout=0 if set_aside_fits else 100))
+            if self.pull in ready or set_aside_fits:
                 self._drain_trajectories()
             if self.router in ready:
                 self._drain_requests()
@@ -182,6 +198,9 @@ class ReplayService:
             if self._checked_trajectory(frames) is not None:
                 self.m_in_flight_at_stop.inc()
                 arrived += 1
+        set_aside = len(self.intake.drain())  # arrived, never stored: in flight at the stop too
+        self.m_in_flight_at_stop.inc(set_aside)
+        arrived += set_aside
         if arrived:
             log.info("replay: %d trajectory batches arrived while stopping (in flight at the stop, not stored)",
                      arrived)
@@ -194,19 +213,47 @@ class ReplayService:
         return self.replay.occupancy < self.replay.capacity
 
     def _drain_trajectories(self) -> None:
+        """Fill free slots: first a set-aside batch whose actor is within its share again, then what
+        arrives, then (nothing else waits) the oldest set-aside batch."""
         for _ in range(DRAIN_PER_POLL):
             if not self._has_room():
                 return
+            within = self.intake.next_set_aside(only_within_share=True)
+            if within is not None:
+                self._store(*within)
+                continue
             frames = recv_message(self.pull, 0, copy=False)
             if frames is None:
+                oldest = self.intake.next_set_aside(only_within_share=False)
+                if oldest is not None:
+                    self._store(*oldest)
                 return
-            self._accept_trajectory(frames)
+            self._offer(frames)
 
-    def _accept_trajectory(self, frames: list) -> None:
-        checked = self._checked_trajectory(frames)
-        if checked is None:
+    def _offer(self, frames: list) -> None:
+        """A trajectory from the socket: stored, set aside or refused by its actor's share (see :mod:`.intake`)."""
+        message = self._decoded(frames)
+        if message is None:
             return
-        batch, actor_id = checked
+        actor_id = int(message.meta["actor_id"])
+        over_share = self.intake.over_share(actor_id)
+        if over_share and self.intake.has_set_aside(actor_id):  # refused unchecked: a flood costs a decode
+            self.m_intake.labels(actor=str(actor_id), outcome="refused").inc()
+            self._reject("over_share", f"actor {actor_id} took more than its share of the last "
+                                       f"{self.intake.window} batches and has one waiting", trajectory=True)
+            return
+        batch = self._validated(message)
+        if batch is None:
+            return
+        if over_share:
+            self.intake.set_aside(actor_id, batch)
+            self.m_intake.labels(actor=str(actor_id), outcome="set_aside").inc()
+            return
+        self._store(actor_id, batch)
+
+    def _store(self, actor_id: int, batch: TrajectoryBatch) -> None:
+        self.intake.taken(actor_id)
+        self.m_intake.labels(actor=str(actor_id), outcome="accepted").inc()
         before = self.replay.dropped_transitions
         before_batches = self.replay.dropped_batches
         self.replay.add(StoredBatch(batch=batch, actor_id=actor_id, batch_id=self.next_batch_id), batch.n_transitions)
@@ -218,8 +265,26 @@ class ReplayService:
 
     def _checked_trajectory(self, frames: list) -> tuple[TrajectoryBatch, int] | None:
         """The batch and its actor id, or None when it was rejected (counted by reason)."""
+        message = self._decoded(frames)
+        if message is None:
+            return None
+        batch = self._validated(message)
+        return None if batch is None else (batch, int(message.meta["actor_id"]))
+
+    def _decoded(self, frames: list) -> Message | None:
+        """The message, its frames and actor id checked, or None when it was rejected (counted by reason)."""
         try:
             message = decode(frames, self.trajectory_schema)
+            if self.bounds is not None:
+                self.bounds.check_actor_id(message.meta["actor_id"])
+        except ProtocolError as exc:
+            self._reject(exc.reason, exc.detail, trajectory=True)
+            return None
+        return message
+
+    def _validated(self, message: Message) -> TrajectoryBatch | None:
+        """The message's batch once its shape, actions and magnitudes are checked, or None (counted)."""
+        try:
             batch = TrajectoryBatch.from_arrays(message.arrays)
             if self.bounds is not None:
                 self.bounds.check_shape(batch)  # first: what follows costs time per transition
@@ -233,7 +298,7 @@ class ReplayService:
         except ValueError as exc:
             self._reject("invalid", str(exc), trajectory=True)
             return None
-        return batch, int(message.meta["actor_id"])
+        return batch
 
     def _reject(self, reason: str, detail: str, trajectory: bool = False) -> None:
         self.m_rejected.labels(reason=reason).inc()
