@@ -195,14 +195,12 @@ class BatchedDisasterSim:
         ) for row in np.flatnonzero(done)]
 
     def _final_observations(self, rows_mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The observations of the rows ``rows_mask`` selects, written afresh (the incremental buffer
-        belongs to the batch's next observation)."""
+        """Copies of the observations of the rows ``rows_mask`` selects, from before their reset: the
+        batch's buffer is brought up to the slot's state (an incremental write, where writing those rows
+        afresh would fill a whole grid per row), and ``step`` writes it again after the reset."""
         rows = np.flatnonzero(rows_mask)
-        core = self._core
-        final = np.empty((rows.size, *self.obs_shape), dtype=np.float32)
-        core.observation.write_dense(final, core.uv_position_m[rows], core.uv_energy_kj[rows] / self.params.e0_kj,
-                                     core.poi_remaining_mbit[rows])
-        return rows, final
+        self._core.write_observation(self._obs)
+        return rows, self._obs[rows]
 
     def _observe(self) -> np.ndarray:
         self._core.write_observation(self._obs)

@@ -20,7 +20,8 @@ ENERGY_TOLERANCE_KJ = physics.ENERGY_TOLERANCE_KJ
 
 @dataclass
 class SlotResult:
-    """What one slot did in each of N envs (arrays with leading axis N)."""
+    """What one slot did in each of N envs (arrays with leading axis N), in arrays new to each step that
+    the simulator never writes again, so callers may keep them."""
 
     reward: np.ndarray  # (N,) eq 9
     reward_efficiency: np.ndarray  # (N,) the bracketed term of eq 9 times kappa_t

@@ -43,15 +43,15 @@ def info_from(core: SimCore, metrics: EpisodeMetrics, row: int, slot: SlotResult
         "uv_position_m": core.uv_position_m[row].copy(),
         "slot": int(core.slot[row]),
     }
-    if slot is not None:
+    if slot is not None:  # a SlotResult's arrays are new each step and never written again: rows, not copies
         info.update({
             "reward_efficiency": float(slot.reward_efficiency[row]),
             "reward_penalty": float(slot.reward_penalty[row]),
-            "uv_collected_mbit": slot.collected_mbit[row].copy(),
-            "uv_dropped_mbit": slot.dropped_mbit[row].copy(),
-            "uv_slot_energy_kj": slot.energy_kj[row].copy(),
-            "uv_blocked": slot.blocked[row].copy(),
-            "uv_newly_depleted": slot.newly_depleted[row].copy(),
+            "uv_collected_mbit": slot.collected_mbit[row],
+            "uv_dropped_mbit": slot.dropped_mbit[row],
+            "uv_slot_energy_kj": slot.energy_kj[row],
+            "uv_blocked": slot.blocked[row],
+            "uv_newly_depleted": slot.newly_depleted[row],
         })
     return info
 
