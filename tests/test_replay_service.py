@@ -237,8 +237,8 @@ def test_batches_that_arrive_while_the_replay_stops_are_counted_as_in_flight_and
     pusher.connect(cluster.trajectories)
     for seq in range(1, 7):  # 4 fill the RER (b_M = 4), 2 wait in the socket: the replay stops reading
         pusher.send_multipart(encode("trajectory", batch().arrays(), {"actor_id": 0, "episodes": []}, seq, "actor"))
-    pusher.send_multipart(encode("trajectory", batch(action_value=9).arrays(), {"actor_id": 0, "episodes": []}, 7,
-                                 "actor"))  # refused when it is read: counted as rejected, not in flight
+    pusher.send_multipart(encode("trajectory", batch().arrays(), {"actor_id": 0, "episodes": []}, 7,
+                                 "actor")[:-1])  # truncated, refused when it is read: rejected, not in flight
     assert wait_until(lambda: service.m_received._value.get() == 4)
     time.sleep(0.3)
     assert service.m_in_flight_at_stop._value.get() == 0  # while it runs, they wait (back-pressure)
@@ -246,7 +246,7 @@ def test_batches_that_arrive_while_the_replay_stops_are_counted_as_in_flight_and
     thread.join(timeout=10)
     assert not thread.is_alive()
     assert service.m_in_flight_at_stop._value.get() == 2
-    assert service.m_rejected_trajectories.labels(reason="invalid")._value.get() == 1
+    assert service.m_rejected_trajectories.labels(reason="truncated")._value.get() == 1
     assert service.m_received._value.get() == 4 and service.replay.occupancy == 4
     pusher.close(linger=0)
     context.destroy(linger=0)

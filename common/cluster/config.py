@@ -99,7 +99,7 @@ class ClusterConfig:
     stop_flush_s: float = 0.5
     """At a stop, how long an actor waits for the trajectory batches it queued to leave (LINGER on its
     close), and how long the replay, stopped together with the actors, goes on reading after the last
-    one arrived (at most stop_timeout_s / 4 in all); what arrives then is counted as in flight at the
+    one arrived (at most stop_timeout_s / 2 in all); what arrives then is counted as in flight at the
     stop (``batches_in_flight_at_stop`` in summary.json), not lost, and not stored."""
     stall_timeout_s: float = 300.0
     """The coordinator fails a run whose env steps have not moved for this long (every actor blocked:

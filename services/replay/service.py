@@ -185,25 +185,31 @@ class ReplayService:
 
     def _drain_at_stop(self) -> None:
         """Read the trajectories that still arrive (the actors stop at the same time and flush what they
-        queued) until none has come for ``stop_flush_s``, within ``stop_timeout_s / 4``; each valid one
-        is counted as in flight at the stop, an invalid one as rejected."""
+        queued) until none has come for ``stop_flush_s``, within ``stop_timeout_s / 2``; each one that
+        decodes is counted as in flight at the stop (not validated further: it is not stored), one that
+        does not as rejected."""
+        started = time.monotonic()
         quiet_ms = int(self.cluster.stop_flush_s * 1000)
-        deadline = time.monotonic() + self.cluster.stop_timeout_s / 4
-        arrived = 0
+        deadline = started + self.cluster.stop_timeout_s / 2
+        arrived, cut_short = 0, True
         while time.monotonic() < deadline:
             frames = recv_message(self.pull, min(quiet_ms, max(int((deadline - time.monotonic()) * 1000), 0)),
                                   copy=False)
             if frames is None:
+                cut_short = time.monotonic() >= deadline
                 break
-            if self._checked_trajectory(frames) is not None:
+            if self._decoded(frames) is not None:
                 self.m_in_flight_at_stop.inc()
                 arrived += 1
         set_aside = len(self.intake.drain())  # arrived, never stored: in flight at the stop too
         self.m_in_flight_at_stop.inc(set_aside)
         arrived += set_aside
+        if cut_short:
+            log.warning("replay: trajectories still arriving after %.1f s of stopping (stop_timeout_s / 2): what "
+                        "is left in the sockets is reported as lost", time.monotonic() - started)
         if arrived:
-            log.info("replay: %d trajectory batches arrived while stopping (in flight at the stop, not stored)",
-                     arrived)
+            log.info("replay: %d trajectory batches arrived while stopping, in %.2f s (in flight at the stop, "
+                     "not stored)", arrived, time.monotonic() - started)
 
     def _has_room(self) -> bool:
         """Take a new batch only into a free slot (Algorithm 2: a batch is replaced once it reached b_K
@@ -262,14 +268,6 @@ class ReplayService:
         self.m_dropped_transitions.inc(self.replay.dropped_transitions - before)
         self.m_dropped_batches.inc(self.replay.dropped_batches - before_batches)
         self.m_occupancy.set(self.replay.occupancy)
-
-    def _checked_trajectory(self, frames: list) -> tuple[TrajectoryBatch, int] | None:
-        """The batch and its actor id, or None when it was rejected (counted by reason)."""
-        message = self._decoded(frames)
-        if message is None:
-            return None
-        batch = self._validated(message)
-        return None if batch is None else (batch, int(message.meta["actor_id"]))
 
     def _decoded(self, frames: list) -> Message | None:
         """The message, its frames and actor id checked, or None when it was rejected (counted by reason)."""
