@@ -73,22 +73,7 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
     sim = results.get("sim")
     if sim:
-        single, copy1 = sim["single_env_steps_per_s"], sim["obs_copy_per_s"]["1"]
-        rows.append(_row("1 simulator", "one env, steps/s", single, copy1, "writing one observation array",
-                         ">= 10,000", single >= sim["targets"]["single_env_steps_per_s"]))
-        best_n = max(sim["batched_env_steps_per_s"], key=lambda n: sim["batched_env_steps_per_s"][n])
-        batched = sim["batched_env_steps_per_s"][best_n]
-        rows.append(_row("1 simulator", f"batched N={best_n}, env steps/s", batched, sim["obs_copy_per_s"][best_n],
-                         f"writing {best_n} observation arrays (per array)", ">= 30,000",
-                         batched >= sim["targets"]["batched_env_steps_per_s"]))
-        fit = step_cost_fit(sim["batched_env_steps_per_s"])
-        if fit is not None:
-            fixed_us, per_env_us = fit
-            sizes = ", ".join(sim["batched_env_steps_per_s"])
-            rows.append(_row("1 simulator", f"cost of a step fixed per call, us (fit over batched N = {sizes})",
-                             fixed_us, 1e6 / single, "one env's whole step, us", "-", None))
-            rows.append(_row("1 simulator", "cost of a step per env, us (same fit)", per_env_us, None, "-", "-",
-                             None))
+        rows += simulator_rows(sim)
     transport = results.get("transport")
     if transport:
         for entry in transport["throughput"]:
@@ -151,6 +136,44 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
                     rows.append(_row("5 scaling", f"{run['actors']} actor(s): {name} framework overhead",
                                      figures["overhead_share"], None, "-", "< 10%",
                                      figures["overhead_share"] < 0.10, unit="share"))
+    return rows
+
+
+def simulator_rows(sim: dict[str, Any]) -> list[dict[str, Any]]:
+    """bench_sim's rows. The reference is the compiled floor (only the per-env arithmetic of a step, one
+    core; twice it for two cores) where the part measured it, else the older copy of the observation."""
+    rows: list[dict[str, Any]] = []
+    single, floor = sim["single_env_steps_per_s"], sim.get("floor_env_steps_per_s")
+    floor_name = "compiled per-env arithmetic of a step (floor), one core"
+    reference, reference_name = (floor, floor_name) if floor else (sim["obs_copy_per_s"]["1"],
+                                                                   "writing one observation array")
+    rows.append(_row("1 simulator", "one env, steps/s (one core)", single, reference, reference_name,
+                     ">= 10,000", single >= sim["targets"]["single_env_steps_per_s"]))
+    best_n = max(sim["batched_env_steps_per_s"], key=lambda n: sim["batched_env_steps_per_s"][n])
+    batched = sim["batched_env_steps_per_s"][best_n]
+    two_cores = sim.get("two_core_env_steps_per_s")
+    if two_cores is None:  # a part from before the two-core run: the one-core batch against its old target
+        rows.append(_row("1 simulator", f"batched N={best_n}, env steps/s", batched, sim["obs_copy_per_s"][best_n],
+                         f"writing {best_n} observation arrays (per array)", ">= 30,000",
+                         batched >= sim["targets"]["batched_env_steps_per_s"]))
+    else:
+        rows.append(_row("1 simulator", f"batched N={best_n}, env steps/s (one core)", batched, floor, floor_name,
+                         "-", None))
+        rows.append(_row("1 simulator", f"batched, 2 processes x N={sim['two_core_batch']}, env steps/s on 2 cores",
+                         two_cores, 2 * floor,
+                         "the floor on two cores (2 x one core)", ">= 100,000",
+                         two_cores >= sim["targets"]["batched_env_steps_per_s"]))
+        rows.append(_row("1 simulator", "the same, env steps per CPU second of each process, summed",
+                         sim["two_core_env_steps_per_s_cpu"], 2 * floor, "the floor on two cores (2 x one core)", "-",
+                         None))
+    fit = step_cost_fit(sim["batched_env_steps_per_s"])
+    if fit is not None:
+        fixed_us, per_env_us = fit
+        sizes = ", ".join(sim["batched_env_steps_per_s"])
+        rows.append(_row("1 simulator", f"cost of a step fixed per call, us (fit over batched N = {sizes})",
+                         fixed_us, 1e6 / single, "one env's whole step, us", "-", None))
+        rows.append(_row("1 simulator", "cost of a step per env, us (same fit)", per_env_us,
+                         1e6 / floor if floor else None, "the floor's env step, us" if floor else "-", "-", None))
     return rows
 
 
