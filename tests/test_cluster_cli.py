@@ -18,7 +18,7 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from disastervc.common.algos.learner import LearnerStats
 from disastervc.common.evaluation.evaluate import MEAN_NAMES as EVAL_METRICS
-from disastervc.common.training.episodes import METRIC_NAMES
+from disastervc.common.sim.core import EPISODE_METRIC_NAMES as METRIC_NAMES
 from disastervc.common.training.summary import SUMMARY_KEYS
 from disastervc.services.coordinator.cli import main
 

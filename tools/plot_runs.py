@@ -88,8 +88,8 @@ def main(runs: tuple[Path, ...], labels: tuple[str, ...], references: tuple[str,
     for name, curve in curves.items():
         cells = []
         for mark in marks:
-            zeta, xi = (value_near(curve[tag], mark, every // 10) for tag in TAGS)
-            cells.append("-" if zeta is None or xi is None else f"{zeta:.2f} / {xi:.3f}")
+            at_zeta, at_xi = (value_near(curve[tag], mark, every // 10) for tag in TAGS)
+            cells.append("-" if at_zeta is None or at_xi is None else f"{at_zeta:.2f} / {at_xi:.3f}")
         click.echo(f"| {name} | " + " | ".join(cells) + " |")
     click.echo(f"wrote {out}", err=True)
 

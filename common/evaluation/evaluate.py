@@ -25,13 +25,12 @@ import numpy as np
 from tqdm import tqdm
 
 from disastervc.common.sim.batched import BatchedDisasterSim
+from disastervc.common.sim.core import EPISODE_METRIC_NAMES, METRIC_NAMES
 from disastervc.common.sim.env import DisasterSimEnv
 from disastervc.common.sim.params import SimParams
 from disastervc.common.sim.scene import Scene
 
-METRIC_NAMES = ("zeta", "sigma", "kappa", "xi", "energy_kj")
-"""Eqs 4, 5, 6, 7 and e_T (total energy of all UVs, kJ), in report order."""
-MEAN_NAMES = (*METRIC_NAMES, "episode_return")
+MEAN_NAMES = EPISODE_METRIC_NAMES
 """What :meth:`EvalResult.means` gives (and the trainers' summary.json ``evaluation`` holds)."""
 DEFAULT_EPISODES = 50
 BATCH_EPISODES = 25

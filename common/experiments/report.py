@@ -21,6 +21,7 @@ from disastervc.common.experiments.reference import (
     text_figures,
 )
 from disastervc.common.experiments.results import ExperimentResult, Row
+from disastervc.common.sim.core import PAPER_METRICS
 from disastervc.common.sim.scene import load_scene
 
 TITLES = {
@@ -31,7 +32,7 @@ TITLES = {
     "uvs": "Impact of the number of UVs U (section 6.3.2, Fig 5)",
     "snr": "Impact of the SNR threshold snr0 (section 6.3.3, Fig 6)",
 }
-TABLE_METRICS = ("zeta", "sigma", "kappa", "xi")
+TABLE_METRICS = PAPER_METRICS
 """The four metrics the paper tabulates (eqs 4-7); energy is reported beside them."""
 NOT_RUN = "not run at this preset"
 ARCHITECTURE_TEXT = {

@@ -12,6 +12,7 @@ from pathlib import Path
 
 from disastervc.common.evaluation import evaluate, make_policy_factory
 from disastervc.common.experiments.results import ExperimentResult, ExperimentRun
+from disastervc.common.sim.core import METRIC_NAMES
 from disastervc.common.sim.scene import load_scene
 
 FIGURE_EXPERIMENTS = ("main",)
@@ -39,7 +40,7 @@ def _draw(run: ExperimentRun, result: ExperimentResult, out: Path, device: str) 
                           progress=False, algo=spec.algo, keep_first_trajectory=True)
     episode = evaluation.episodes[0]
     assert episode.trajectory_m is not None and episode.poi_collected_mbit is not None
-    metrics = {name: float(getattr(episode, name)) for name in ("zeta", "sigma", "kappa", "xi", "energy_kj")}
+    metrics = {name: float(getattr(episode, name)) for name in METRIC_NAMES}
     seed = f", training seed {spec.seed}" if spec.seed is not None else ""
     title = f"{spec.label} ({'sampled actions' if spec.learned else 'planner'}{seed}), episode seed {episode.seed}"
     path = out / f"trajectory-{spec.algo}.png"

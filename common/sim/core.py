@@ -35,9 +35,20 @@ class SlotResult:
     truncated: np.ndarray  # (N,) T slots reached
 
 
+PAPER_METRICS = ("zeta", "sigma", "kappa", "xi")
+"""The paper's four metrics: data collection ratio (eq 4), dropout ratio (eq 5), geographical fairness
+(eq 6), energy efficiency (eq 7). The one vocabulary of metric names, with the two below."""
+METRIC_NAMES = (*PAPER_METRICS, "energy_kj")
+""":data:`PAPER_METRICS` and e_T, the energy all UVs used (kJ): what an evaluation reports, in report order."""
+EPISODE_METRIC_NAMES = (*METRIC_NAMES, "episode_return")
+""":data:`METRIC_NAMES` and the undiscounted sum of eq 9's rewards: what is averaged over episodes (the
+trainers' episode curves and evaluation means)."""
+
+
 @dataclass
 class EpisodeMetrics:
-    """Running or final metrics of N episodes, eqs 4-7 (arrays with leading axis N)."""
+    """Running or final metrics of N episodes, eqs 4-7 (arrays with leading axis N); the names of what is
+    reported are :data:`METRIC_NAMES`."""
 
     zeta: np.ndarray
     sigma: np.ndarray

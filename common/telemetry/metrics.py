@@ -75,7 +75,7 @@ EPISODE_ENERGY = _spec("dvc_episode_energy_joules", "gauge", "Energy the UVs use
 EPISODE_RETURN = _spec("dvc_episode_return", "gauge", "Undiscounted return of the last episode.")
 EPISODE_METRICS = {"zeta": EPISODE_ZETA, "sigma": EPISODE_SIGMA, "kappa": EPISODE_KAPPA, "xi": EPISODE_XI,
                    "energy_kj": EPISODE_ENERGY, "episode_return": EPISODE_RETURN}
-"""The gauge of each finished-episode metric (``common.training.episodes.METRIC_NAMES``, the names of the
+"""The gauge of each finished-episode metric (``common.sim.core.EPISODE_METRIC_NAMES``, the names of the
 ``episode/...`` curves); a gauge holds the metric times its :data:`EPISODE_GAUGE_SCALE`."""
 EPISODE_GAUGE_SCALE = {"energy_kj": 1000.0}
 """Gauges in base units: the energy in joules (the episode reports kJ); 1 for the others."""

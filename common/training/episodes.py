@@ -8,8 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from disastervc.common.sim.batched import FinishedEpisode
-
-METRIC_NAMES = ("zeta", "sigma", "kappa", "xi", "energy_kj", "episode_return")
+from disastervc.common.sim.core import EPISODE_METRIC_NAMES
 
 
 @dataclass
@@ -23,7 +22,7 @@ class EpisodeTracker:
     def add(self, finished: list[FinishedEpisode]) -> None:
         for episode in finished:
             self.episodes += 1
-            self._recent.append({name: float(getattr(episode, name)) for name in METRIC_NAMES})
+            self._recent.append({name: float(getattr(episode, name)) for name in EPISODE_METRIC_NAMES})
             while len(self._recent) > self.window:
                 self._recent.popleft()
 

@@ -12,8 +12,9 @@ from typing import TextIO
 from tqdm import tqdm
 
 from disastervc.common.evaluation.report import format_number
+from disastervc.common.sim.core import PAPER_METRICS
 
-METRICS_SHOWN = ("zeta", "sigma", "kappa", "xi")
+METRICS_SHOWN = PAPER_METRICS
 
 
 def progress_postfix(updates_per_s: float, episodes: int, means: dict[str, float]) -> str:

@@ -22,6 +22,7 @@ from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.sim.batched import BatchedDisasterSim, FinishedEpisode
+from disastervc.common.sim.core import EPISODE_METRIC_NAMES
 from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
@@ -34,8 +35,7 @@ from disastervc.common.wire.security import load_service_keys, load_weights_sign
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 
 log = logging.getLogger(__name__)
-EPISODE_FIELDS = ("zeta", "sigma", "kappa", "xi", "energy_kj", "collected_mbit", "dropped_mbit",
-                  "episode_return", "episode_length")
+EPISODE_FIELDS = (*EPISODE_METRIC_NAMES, "collected_mbit", "dropped_mbit", "episode_length")
 
 
 class NoWeightsError(RuntimeError):
