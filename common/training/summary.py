@@ -7,12 +7,14 @@ from __future__ import annotations
 from typing import Any
 
 SUMMARY_KEYS = ("algo", "scene", "run_dir", "env_steps", "updates", "episodes", "weight_version", "wall_s",
-                "stopped_by", "checkpoint", "evaluation", "evaluation_greedy")
+                "stopped_by", "checkpoint", "evaluation", "evaluation_greedy", "training_episodes")
 """``stopped_by``: "budget", the signal's name ("SIGINT", "SIGTERM") or "failed" (the cluster gave up on a
 process). ``checkpoint``: the run's latest.pth (None if it wrote none). ``evaluation``: see
 :func:`evaluation_record`, with sampled actions; its mean metrics also appear at the top level.
 ``evaluation_greedy``: the same episodes with each UV's most likely move (the paper does not say which
-it reports; a trained policy can score very differently under the two)."""
+it reports; a trained policy can score very differently under the two). ``training_episodes``: the means of
+the latest finished training episodes (dvc-train: its last 20; dvc-cluster up: the last 20 episode reports
+of its processes), as in the last ``episode/...`` TensorBoard point."""
 
 
 TRANSPORT_KEYS = ("trajectory_batches_sent", "trajectory_batches_received", "trajectory_batches_rejected",

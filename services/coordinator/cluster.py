@@ -139,6 +139,8 @@ class ClusterRun:
         self.m_running = self.metrics.gauge("dvc_cluster_processes_running", "Child processes alive.")
         self.view = ClusterView()
         self.last_metrics_text: dict[str, str] = {}
+        self.training_episodes: dict[str, float] = {}
+        """Means of the latest finished episodes (the last ``episode/...`` point), as dvc-train reports them."""
         self.final_counters: set[str] = set()
         """Processes whose counters in summary.json are those they ended with (the others': a last scrape)."""
         self.process_configs: dict[Path, str] = {}
@@ -257,6 +259,7 @@ class ClusterRun:
                 self._write_timeline(timeline, time.perf_counter() - started, reports)
                 env_steps = self.view.count("dvc_env_steps_total")
                 curves.add(env_steps, reports, self.last_metrics_text.get("learner"))
+                self.training_episodes = curves.recent_means()
                 self.m_env_steps.set(env_steps)
                 self.m_running.set(supervisor.running())
                 progress.update(env_steps, self.view.count("dvc_learner_updates_total"),
@@ -304,7 +307,8 @@ class ClusterRun:
             "replay_batches_dropped": view.count("dvc_replay_batches_dropped_total"),
             "replay_batches_served": view.count("dvc_replay_batches_served_total"),
             "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},
-            "failed": failed, "last_training_episode": view.latest_episode, "checkpoint": None, "evaluation": {},
+            "failed": failed, "training_episodes": self.training_episodes,
+            "last_training_episode": view.latest_episode, "checkpoint": None, "evaluation": {},
             "evaluation_greedy": {},
         }
         summary["processes"] = self._process_report(supervisor)

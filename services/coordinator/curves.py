@@ -59,6 +59,10 @@ class ClusterCurves:
             self._scalars.add_many("learner", stats, env_steps)
             self._last_updates, self._last_learner_step = updates, env_steps
 
+    def recent_means(self) -> dict[str, float]:
+        """The ``episode/...`` values last written: means of the latest episode reports (empty before one)."""
+        return window_means(self._recent)
+
     def close(self) -> None:
         self._scalars.close()
 
