@@ -23,12 +23,9 @@ two UVs gave a bit-identical observation.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any
-
 import numpy as np
-from numba import njit
 
+from disastervc.common.sim.physics import compiled
 from disastervc.common.sim.scene import Scene
 
 CUBE_M = 20.0
@@ -173,10 +170,7 @@ class ObservationWriter:
             self.forget()
 
 
-_jit: Callable[[Callable[..., Any]], Callable[..., Any]] = njit(cache=True)
-
-
-@_jit
+@compiled
 def _cube_of(position_m, cube_high, cube_stride):
     """:func:`cube_index` of one position (3,): floor division by the cube side, clipped per axis."""
     flat = 0
@@ -185,13 +179,13 @@ def _cube_of(position_m, cube_high, cube_stride):
     return flat
 
 
-@_jit
+@compiled
 def _uv_cubes(positions_m, cube_high, cube_stride, out):
     for row in range(positions_m.shape[0]):
         out[row] = _cube_of(positions_m[row], cube_high, cube_stride)
 
 
-@_jit
+@compiled
 def _write_incremental(flat, fresh, uv_position_m, uv_energy_fraction, poi_remaining_mbit, static_channel0,
                        poi_initial_mbit, poi_slot, poi_cube_list, cube_slot, cube_high, cube_stride, markers,
                        uv_cubes, uv_bins, poi_sums):

@@ -8,9 +8,12 @@ Each rule is written once, as a scalar function over one UV, one link or one box
 ``N`` and UVs ``U``, no state) and loop the same scalar functions over their inputs, so the planners,
 the tests and the step share one implementation.
 
-Kernels are compiled on first use and cached under ``__pycache__`` (``cache=True``): a process that
-finds the cache loads them in a fraction of a second. ``error_model="numpy"`` gives division NumPy's
-IEEE rules (x / 0 is inf or nan), which the slab test relies on.
+Kernels are compiled on first use (5-10 s for the step's, once per checkout) and cached under
+``__pycache__`` (see :func:`compiled`): a process that finds the cache loads them in about 0.2 s, on
+top of ~0.2 s to import numba. Every kernel the step calls lives in this one file because numba's cache
+is invalidated when the cached kernel's own file changes, not when a kernel it calls in another file
+does. ``error_model="numpy"`` gives division NumPy's IEEE rules (x / 0 is inf or nan), which the slab
+test relies on.
 """
 
 from __future__ import annotations
@@ -29,8 +32,16 @@ MIN_LINK_DISTANCE_M = 1.0
 ENERGY_TOLERANCE_KJ = 1e-9
 """A UV can pay for a slot that costs up to this much more than it has left (rounding of the sums)."""
 
-# typed as a plain decorator: numba's Dispatcher stubs do not describe calls with many arguments
-_jit: Callable[[Callable[..., Any]], Callable[..., Any]] = njit(cache=True, error_model="numpy")
+
+def compiled(function: Callable[..., Any]) -> Callable[..., Any]:
+    """``numba.njit`` with the cache on and NumPy's float rules; where numba finds no writable cache folder
+    (``__pycache__`` beside the file, NUMBA_CACHE_DIR, the user's cache: all read-only in an installed
+    image) it compiles in every process instead of failing at import. Typed as a plain callable: numba's
+    Dispatcher stubs do not describe calls with many arguments."""
+    try:
+        return njit(cache=True, error_model="numpy")(function)
+    except RuntimeError:  # "cannot cache function ...: no locator available"
+        return njit(error_model="numpy")(function)
 
 
 def channel_constants(params: SimParams) -> tuple[float, ...]:
@@ -79,7 +90,7 @@ def canonical_moves(params: SimParams) -> np.ndarray:
 
 # --- obstacles and the workzone -------------------------------------------------------------------------
 
-@_jit
+@compiled
 def _segment_hits_box(start, end, box_min, box_max, box):
     """Whether the segment start -> end (3,) passes strictly inside open box ``box`` (slab method).
 
@@ -99,7 +110,7 @@ def _segment_hits_box(start, end, box_min, box_max, box):
     return t_enter < t_exit and t_exit > 0.0 and t_enter < 1.0
 
 
-@_jit
+@compiled
 def _hits_listed(start, end, box_min, box_max, column_m, last, boxes):
     """:func:`_segment_hits_box` over the boxes that :class:`ObstacleColumns` lists for the start's column."""
     column_x = min(max(np.int64(start[0] // column_m), 0), last[0])
@@ -113,7 +124,7 @@ def _hits_listed(start, end, box_min, box_max, column_m, last, boxes):
     return False
 
 
-@_jit
+@compiled
 def _segments_hit_all(start, end, box_min, box_max, out):
     for segment in range(start.shape[0]):
         hit = False
@@ -124,7 +135,7 @@ def _segments_hit_all(start, end, box_min, box_max, out):
         out[segment] = hit
 
 
-@_jit
+@compiled
 def _segments_hit_listed(start, end, box_min, box_max, column_m, last, boxes, out):
     for segment in range(start.shape[0]):
         out[segment] = _hits_listed(start[segment], end[segment], box_min, box_max, column_m, last, boxes)
@@ -192,7 +203,7 @@ class ObstacleColumns:
         return out.reshape(shape)
 
 
-@_jit
+@compiled
 def _inside_workzone(point, workzone_m):
     """Closed workzone [0, L] on every axis (z = 0 is the ground, where ground vehicles drive)."""
     inside = True
@@ -201,7 +212,7 @@ def _inside_workzone(point, workzone_m):
     return inside
 
 
-@_jit
+@compiled
 def _points_inside(points, workzone_m, out):
     for row in range(points.shape[0]):
         out[row] = _inside_workzone(points[row], workzone_m)
@@ -217,7 +228,7 @@ def inside_workzone(points: np.ndarray, workzone_m: np.ndarray) -> np.ndarray:
 
 # --- the channel (eqs 2-3) ------------------------------------------------------------------------------
 
-@_jit
+@compiled
 def _link_geometry(offset_x, offset_y, offset_z):
     """Distance (m, at least MIN_LINK_DISTANCE_M) and elevation (degrees in [0, 90], from the horizontal
     plane) of a link whose UV sits at ``offset`` from its PoI."""
@@ -227,7 +238,7 @@ def _link_geometry(offset_x, offset_y, offset_z):
     return distance, elevation_deg
 
 
-@_jit
+@compiled
 def _path_loss_db(distance_m, elevation_deg, channel):
     """Eq 2: free-space loss 20 log10(4 pi f l / c) plus the LoS/NLoS excess, elevation in degrees."""
     freq_hz, psi_los_db, psi_nlos_db, alpha1, alpha2 = channel[0], channel[1], channel[2], channel[3], channel[4]
@@ -236,32 +247,32 @@ def _path_loss_db(distance_m, elevation_deg, channel):
     return free_space + excess
 
 
-@_jit
+@compiled
 def _snr_db(distance_m, elevation_deg, channel):
     """snr = Psi_tx - omega (eq 2) - Psi_n, all in dB."""
     return channel[5] - _path_loss_db(distance_m, elevation_deg, channel) - channel[6]
 
 
-@_jit
+@compiled
 def _rate(snr, channel):
     """Shannon rate W log2(1 + snr) with snr converted from dB to linear, in Mbit/s."""
     return channel[7] * np.log2(1.0 + 10.0 ** (snr / 10.0)) / 1e6
 
 
-@_jit
+@compiled
 def _link_geometry_all(offset, distance, elevation):
     for row in range(offset.shape[0]):
         distance[row], elevation[row] = _link_geometry(offset[row, 0], offset[row, 1], offset[row, 2])
 
 
-@_jit
+@compiled
 def _channel_all(distance, elevation, channel, snr, loss):
     for row in range(distance.shape[0]):
         loss[row] = _path_loss_db(distance[row], elevation[row], channel)
         snr[row] = _snr_db(distance[row], elevation[row], channel)
 
 
-@_jit
+@compiled
 def _rate_all(snr, channel, out):
     for row in range(snr.shape[0]):
         out[row] = _rate(snr[row], channel)
@@ -306,7 +317,7 @@ def rate_mbit_per_s(snr: np.ndarray, params: SimParams) -> np.ndarray:
 
 # --- collection (eq 3) and fairness (eq 6) --------------------------------------------------------------
 
-@_jit
+@compiled
 def _select_nearest(squared_m2, holding, chosen):
     """The up to ``len(chosen)`` PoIs nearest by ``squared_m2`` (P,) among those where ``holding`` (P,),
     written into ``chosen`` nearest first (equal distances: the lower index first); returns how many."""
@@ -329,7 +340,7 @@ def _select_nearest(squared_m2, holding, chosen):
     return count
 
 
-@_jit
+@compiled
 def _collect_uv(uv_m, collect_s, poi_position_m, remaining_mbit, collected_mbit, dropped_mbit,
                 radius_m, channel, squared_m2, holding, chosen):
     """Eq 3 for one active UV at ``uv_m`` (3,) of one env, whose per-PoI arrays (P,) it updates in place;
@@ -363,7 +374,7 @@ def _collect_uv(uv_m, collect_s, poi_position_m, remaining_mbit, collected_mbit,
     return got_total, lost_total, count
 
 
-@_jit
+@compiled
 def _collect_env(uv_position_m, collect_s, active, poi_position_m, remaining_mbit, collected_mbit, dropped_mbit,
                  radius_m, n_serviced, channel, collected_out, dropped_out):
     """Eq 3 for the UVs (U, 3) of one env in index order (an earlier UV empties a shared PoI first)."""
@@ -379,7 +390,7 @@ def _collect_env(uv_position_m, collect_s, active, poi_position_m, remaining_mbi
             collected_out[uv], dropped_out[uv] = 0.0, 0.0
 
 
-@_jit
+@compiled
 def _collect_all(uv_position_m, collect_s, active, poi_position_m, remaining_mbit, collected_mbit, dropped_mbit,
                  radius_m, n_serviced, channel, collected_out, dropped_out):
     for env in range(uv_position_m.shape[0]):
@@ -388,7 +399,7 @@ def _collect_all(uv_position_m, collect_s, active, poi_position_m, remaining_mbi
                      dropped_out[env])
 
 
-@_jit
+@compiled
 def _jain(collected_mbit, data_mbit):
     """Eq 6 on the fractions collected_mbit / data_mbit (P,): (sum x)^2 / (P sum x^2); 0 where nothing
     was served."""
@@ -400,7 +411,7 @@ def _jain(collected_mbit, data_mbit):
     return total * total / (collected_mbit.shape[0] * squares) if squares > 0.0 else 0.0
 
 
-@_jit
+@compiled
 def _jain_rows(fractions, out):
     ones = np.ones(fractions.shape[1])
     for row in range(fractions.shape[0]):
@@ -438,7 +449,7 @@ def nearest_data_distance_m(uv_position_m: np.ndarray, poi_axes_m: np.ndarray, h
     return np.sqrt(np.where(np.isfinite(nearest), nearest, 0.0))
 
 
-@_jit
+@compiled
 def _select_rows(squared_m2, holding, chosen, served):
     for row in range(squared_m2.shape[0]):
         count = _select_nearest(squared_m2[row], holding[row], chosen[row])
@@ -512,7 +523,7 @@ def collect_one_uv(uv_position_m: np.ndarray, collect_s: np.ndarray, active: np.
     return collected, dropped, count
 
 
-@_jit
+@compiled
 def _collect_one_all(uv_position_m, collect_s, active, poi_position_m, remaining_mbit, collected_mbit,
                      dropped_mbit, radius_m, n_serviced, channel, collected_out, dropped_out,
                      count_out):
@@ -547,7 +558,7 @@ def collect_all_uvs(uv_position_m: np.ndarray, collect_s: np.ndarray, active: np
 
 # --- one slot (section 3.1, eq 9) -----------------------------------------------------------------------
 
-@_jit
+@compiled
 def _move_uv(position_m, move, displacement_m, length_m, workzone_m, box_min, box_max, column_m, last, boxes,
              target_m):
     """Where move ``move`` takes a UV at ``position_m`` (written into ``target_m``), its length, and
@@ -560,7 +571,7 @@ def _move_uv(position_m, move, displacement_m, length_m, workzone_m, box_min, bo
     return length_m[move], refused
 
 
-@_jit
+@compiled
 def _efficiency(collected_mbit, dropped_mbit, energy_kj):
     """(1/U) sum_u d_t^u / e_t^u * (1 - d_t-^u / (d_t^u + d_t-^u)) of eq 9; a UV that spent no energy
     or moved no data contributes 0."""
@@ -572,7 +583,7 @@ def _efficiency(collected_mbit, dropped_mbit, energy_kj):
     return total / collected_mbit.shape[0]
 
 
-@_jit
+@compiled
 def step_envs(actions, action_weights, displacement_m, length_m, workzone_m, box_min, box_max, column_m, last, boxes,
               poi_position_m, poi_data_mbit, uv_position_m, uv_energy_kj, uv_energy_used_kj, uv_depleted,
               remaining_mbit, collected_poi_mbit, dropped_poi_mbit, slot, constants, channel,
@@ -631,7 +642,7 @@ def step_envs(actions, action_weights, displacement_m, length_m, workzone_m, box
         truncated[env] = slot[env] >= horizon and not terminated[env]
 
 
-@_jit
+@compiled
 def episode_metrics(collected_poi_mbit, dropped_poi_mbit, uv_energy_used_kj, total_data_mbit, kappa, collected,
                     dropped, energy, zeta, sigma, xi):
     """Eqs 4-7 per env from the state: Mbit collected and dropped over all PoIs, kJ used over all UVs,
