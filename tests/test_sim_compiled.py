@@ -6,7 +6,7 @@ import pytest
 from numba import njit
 from numba.core import caching
 
-from disastervc.common.sim import physics
+from disastervc.common.sim import kernels
 
 
 def test_a_kernel_compiles_uncached_where_no_cache_folder_is_writable(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -16,4 +16,4 @@ def test_a_kernel_compiles_uncached_where_no_cache_folder_is_writable(monkeypatc
     monkeypatch.setattr(caching.CacheImpl, "_locator_classes", [])  # what numba sees on a read-only disk
     with pytest.raises(RuntimeError, match="no locator available"):
         njit(cache=True)(add_one)  # numba alone fails at import time there
-    assert physics.compiled(add_one)(1.0) == 2.0
+    assert kernels.compiled(add_one)(1.0) == 2.0

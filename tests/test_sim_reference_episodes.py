@@ -1,6 +1,6 @@
 """Random-action episodes against final metrics recorded from the NumPy simulator.
 
-The compiled step (physics.step_envs) replaced a vectorised NumPy step; these literals are what that
+The compiled step (kernels.step_envs) replaced a vectorised NumPy step; these literals are what that
 NumPy step gave, so they pin the physics across the change and any later one. They were made at commit
 0055ca0 (before the compiled kernels) by playing, for each (seed, hover share) below, one whole
 episode of a raw DisasterSimEnv(scene) reset with ``seed``, whose actions come from

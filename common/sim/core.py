@@ -10,12 +10,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from disastervc.common.sim import physics
+from disastervc.common.sim import kernels, physics
 from disastervc.common.sim.observation import ObservationWriter
 from disastervc.common.sim.params import SimParams
 from disastervc.common.sim.scene import Scene
 
-ENERGY_TOLERANCE_KJ = physics.ENERGY_TOLERANCE_KJ
+ENERGY_TOLERANCE_KJ = kernels.ENERGY_TOLERANCE_KJ
 
 
 @dataclass
@@ -88,7 +88,7 @@ class SimCore:
         obstacles = physics.ObstacleColumns.build(scene.obstacle_min_m, scene.obstacle_max_m, scene.workzone_m,
                                                   float(self.move_length_m.max()) + 1.0)
         self._poi_axes_m = np.ascontiguousarray(scene.poi_position_m.T)
-        # what physics.step_envs reads besides the state, in its order
+        # what kernels.step_envs reads besides the state, in its order
         self._fixed = (self._action_weights, self.move_displacement_m, self.move_length_m,
                        np.ascontiguousarray(scene.workzone_m, dtype=np.float64), obstacles.box_min, obstacles.box_max,
                        obstacles.column_m, obstacles.last, obstacles.boxes,
@@ -127,7 +127,7 @@ class SimCore:
         flags = [np.empty(shape_nu, dtype=bool) for _ in range(2)]
         ends = [np.empty(self.n_envs, dtype=bool) for _ in range(2)]
         self._kappa = kappa_t = np.empty(self.n_envs)  # a new array: metrics() handed out the old one
-        physics.step_envs(np.asarray(actions, dtype=np.int64), *self._fixed, self.uv_position_m, self.uv_energy_kj,
+        kernels.step_envs(np.asarray(actions, dtype=np.int64), *self._fixed, self.uv_position_m, self.uv_energy_kj,
                           self.uv_energy_used_kj, self.uv_depleted, self.poi_remaining_mbit, self.poi_collected_mbit,
                           self.poi_dropped_mbit, self.slot, *self._constants, *rows, *per_uv, *flags, *ends, kappa_t)
         reward, efficiency, penalty = rows
@@ -143,7 +143,7 @@ class SimCore:
         ``poi_collected_mbit`` directly gets the kappa of the last step."""
         collected, dropped, energy, zeta, sigma, xi = (np.empty(self.n_envs) for _ in range(6))
         kappa = self._kappa
-        physics.episode_metrics(self.poi_collected_mbit, self.poi_dropped_mbit, self.uv_energy_used_kj,
+        kernels.episode_metrics(self.poi_collected_mbit, self.poi_dropped_mbit, self.uv_energy_used_kj,
                                 self.total_data_mbit, kappa, collected, dropped, energy, zeta, sigma, xi)
         return EpisodeMetrics(zeta=zeta, sigma=sigma, kappa=kappa, xi=xi, energy_kj=energy,
                               collected_mbit=collected, dropped_mbit=dropped)

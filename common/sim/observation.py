@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from disastervc.common.sim.physics import compiled
+from disastervc.common.sim.kernels import compiled
 from disastervc.common.sim.scene import Scene
 
 CUBE_M = 20.0
