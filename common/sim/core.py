@@ -127,9 +127,10 @@ class SimCore:
         flags = [np.empty(shape_nu, dtype=bool) for _ in range(2)]
         ends = [np.empty(self.n_envs, dtype=bool) for _ in range(2)]
         self._kappa = kappa_t = np.empty(self.n_envs)  # a new array: metrics() handed out the old one
-        kernels.step_envs(np.asarray(actions, dtype=np.int64), *self._fixed, self.uv_position_m, self.uv_energy_kj,
-                          self.uv_energy_used_kj, self.uv_depleted, self.poi_remaining_mbit, self.poi_collected_mbit,
-                          self.poi_dropped_mbit, self.slot, *self._constants, *rows, *per_uv, *flags, *ends, kappa_t)
+        triples = np.ascontiguousarray(actions, dtype=np.int64)  # one array type: one compiled kernel
+        kernels.step_envs(triples, *self._fixed, self.uv_position_m, self.uv_energy_kj, self.uv_energy_used_kj,
+                          self.uv_depleted, self.poi_remaining_mbit, self.poi_collected_mbit, self.poi_dropped_mbit,
+                          self.slot, *self._constants, *rows, *per_uv, *flags, *ends, kappa_t)
         reward, efficiency, penalty = rows
         collected, dropped, spent_kj = per_uv
         return SlotResult(reward=reward, reward_efficiency=efficiency, reward_penalty=penalty,
