@@ -191,7 +191,7 @@ def select_nearest(squared_m2, holding, chosen):
 
 @compiled
 def collect_uv(uv_m, collect_s, poi_position_m, remaining_mbit, collected_mbit, dropped_mbit,
-                radius_m, channel, squared_m2, holding, chosen):
+               radius_m, channel, squared_m2, holding, chosen):
     """Eq 3 for one active UV at ``uv_m`` (3,) of one env, whose per-PoI arrays (P,) it updates in place;
     ``squared_m2``, ``holding`` (P,) and ``chosen`` (n_serviced,) are scratch. Returns the Mbit it
     collected and dropped and how many PoIs it served (see :func:`~disastervc.common.sim.physics.collect_one_uv`)."""
@@ -208,7 +208,7 @@ def collect_uv(uv_m, collect_s, poi_position_m, remaining_mbit, collected_mbit, 
     for slot in range(count):
         poi = chosen[slot]
         distance, elevation = link_geometry(uv_m[0] - poi_position_m[poi, 0], uv_m[1] - poi_position_m[poi, 1],
-                                             uv_m[2] - poi_position_m[poi, 2])
+                                            uv_m[2] - poi_position_m[poi, 2])
         snr = snr_db(distance, elevation, channel)
         available = remaining_mbit[poi]
         amount = min(available, rate_mbit_per_s(snr, channel) * share_s)
@@ -225,7 +225,7 @@ def collect_uv(uv_m, collect_s, poi_position_m, remaining_mbit, collected_mbit, 
 
 @compiled
 def collect_env(uv_position_m, collect_s, active, poi_position_m, remaining_mbit, collected_mbit, dropped_mbit,
-                 radius_m, n_serviced, channel, collected_out, dropped_out):
+                radius_m, n_serviced, channel, collected_out, dropped_out):
     """Eq 3 for the UVs (U, 3) of one env in index order (an earlier UV empties a shared PoI first)."""
     n_pois = poi_position_m.shape[0]
     squared_m2, holding = np.empty(n_pois), np.empty(n_pois, dtype=np.bool_)
@@ -244,8 +244,8 @@ def collect_envs(uv_position_m, collect_s, active, poi_position_m, remaining_mbi
                  radius_m, n_serviced, channel, collected_out, dropped_out):
     for env in range(uv_position_m.shape[0]):
         collect_env(uv_position_m[env], collect_s[env], active[env], poi_position_m, remaining_mbit[env],
-                     collected_mbit[env], dropped_mbit[env], radius_m, n_serviced, channel, collected_out[env],
-                     dropped_out[env])
+                    collected_mbit[env], dropped_mbit[env], radius_m, n_serviced, channel, collected_out[env],
+                    dropped_out[env])
 
 
 @compiled
@@ -279,8 +279,8 @@ def select_rows(squared_m2, holding, chosen, served):
 
 @compiled
 def collect_one_uv_rows(uv_position_m, collect_s, active, poi_position_m, remaining_mbit, collected_mbit,
-                     dropped_mbit, radius_m, n_serviced, channel, collected_out, dropped_out,
-                     count_out):
+                        dropped_mbit, radius_m, n_serviced, channel, collected_out, dropped_out,
+                        count_out):
     n_pois = poi_position_m.shape[0]
     squared_m2, holding = np.empty(n_pois), np.empty(n_pois, dtype=np.bool_)
     chosen = np.empty(min(n_serviced, n_pois), dtype=np.int64)
@@ -295,7 +295,7 @@ def collect_one_uv_rows(uv_position_m, collect_s, active, poi_position_m, remain
 
 @compiled
 def move_uv(position_m, move, displacement_m, length_m, workzone_m, box_min, box_max, column_m, last, boxes,
-             target_m):
+            target_m):
     """Where move ``move`` takes a UV at ``position_m`` (written into ``target_m``), its length, and
     whether it is refused: it leaves the workzone or crosses an obstacle."""
     for axis in range(3):
@@ -344,7 +344,7 @@ def step_envs(actions, action_weights, displacement_m, length_m, workzone_m, box
             move = (actions[env, uv, 0] * action_weights[0] + actions[env, uv, 1] * action_weights[1]
                     + actions[env, uv, 2] * action_weights[2])
             length, refused = move_uv(position_m, move, displacement_m, length_m, workzone_m, box_min,
-                                       box_max, column_m, last, boxes, target_m)
+                                      box_max, column_m, last, boxes, target_m)
             alive = not uv_depleted[env, uv]
             blocked[env, uv] = refused and length > 0.0 and alive
             flown_m = 0.0 if refused else length

@@ -82,7 +82,7 @@ def segment_hits_boxes(start: np.ndarray, end: np.ndarray, box_min: np.ndarray,
     out = np.zeros(starts.shape[0], dtype=bool)
     if box_min.shape[0]:
         kernels.segments_hit_all(starts, ends, np.ascontiguousarray(box_min, dtype=np.float64),
-                          np.ascontiguousarray(box_max, dtype=np.float64), out)
+                                 np.ascontiguousarray(box_max, dtype=np.float64), out)
     return out.reshape(shape)
 
 
@@ -152,7 +152,7 @@ def _channel(distance_m: np.ndarray, elevation_deg: np.ndarray, params: SimParam
                                               np.asarray(elevation_deg, dtype=np.float64))
     snr, loss = np.empty(distance.size), np.empty(distance.size)
     kernels.channel_rows(np.ascontiguousarray(distance).reshape(-1), np.ascontiguousarray(elevation).reshape(-1),
-                 channel_constants(params), snr, loss)
+                         channel_constants(params), snr, loss)
     return snr.reshape(distance.shape), loss.reshape(distance.shape)
 
 
