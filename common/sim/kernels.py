@@ -324,11 +324,11 @@ def step_envs(actions, action_weights, displacement_m, length_m, workzone_m, box
               remaining_mbit, collected_poi_mbit, dropped_poi_mbit, slot, constants, channel,
               reward, efficiency, penalty, collected_mbit, dropped_mbit, energy_kj, blocked, newly_depleted,
               terminated, truncated, kappa):
-    """One slot of N envs: every UV moves (or is refused), pays, then collects (eq 3) in index order;
-    then eq 9 scores the slot. The state arrays are updated
-    in place and the slot's quantities written into the outputs (see SimCore.step and SlotResult).
-    ``actions`` (N, U, 3) are (polar, azimuth, distance) indices; ``action_weights`` (3,) flattens them
-    into rows of the move table."""
+    """One slot of N envs (section 3.1): every UV moves (or is refused) and pays (section 3.1.3), then the
+    UVs collect (eq 3) in index order, then eq 9 scores the slot. The state arrays are updated in place
+    and the slot's quantities written into the outputs (see SimCore.step and SlotResult). ``actions``
+    (N, U, 3) are (polar, azimuth, distance) indices; ``action_weights`` (3,) flattens them into rows of
+    the move table."""
     tau_s, speed_mps, beta1, beta2, penalty_each, horizon, radius_m, n_serviced = constants
     n_envs, n_uvs = actions.shape[0], actions.shape[1]
     n_pois = poi_position_m.shape[0]
