@@ -108,6 +108,27 @@ class StopSignal:
         return self._event.wait(seconds)
 
 
+class DrainRequest:
+    """Set by SIGUSR1, which ``dvc-cluster up`` sends the replay as the run stops, before the actors'
+    SIGTERM: take in what the actors still flush and count it, instead of leaving it in the sockets. The
+    coordinator starts its children with SIGUSR1 blocked (its default action ends a process), and
+    ``install`` unblocks it once the handler is in place, so one sent while the replay started waits."""
+
+    def __init__(self) -> None:
+        self._event = threading.Event()
+
+    def install(self) -> DrainRequest:
+        signal.signal(signal.SIGUSR1, lambda _number, _frame: self._event.set())
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGUSR1})
+        return self
+
+    def set(self) -> None:
+        self._event.set()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+
 def start_process(service: str, log_file: Path | None, metrics_port: int | None, metrics_host: str
                   ) -> tuple[logging.Logger, MetricsRegistry]:
     """Logging to stderr (and ``log_file``), and the /metrics endpoint when a port is given."""

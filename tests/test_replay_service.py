@@ -224,28 +224,31 @@ def test_a_connection_that_asks_and_never_reads_is_dropped_instead_of_stalling_t
 
 
 
-def test_batches_that_arrive_while_the_replay_stops_are_counted_as_in_flight_and_not_stored():
+def test_batches_that_arrive_while_the_run_stops_are_counted_as_in_flight_and_not_stored():
     cluster = ClusterConfig(trajectories=f"tcp://127.0.0.1:{free_port()}", batches=f"tcp://127.0.0.1:{free_port()}",
                             stop_flush_s=0.3)
     service = ReplayService(cluster, capacity=4, max_uses=2, obs_shape=OBS_SHAPE, n_action_components=6,
                             metrics=MetricsRegistry("replay", process_metrics=False), action_dims=ACTION_DIMS)
-    stop = threading.Event()
-    thread = threading.Thread(target=service.run, args=(stop,), daemon=True)
+    stop, drain = threading.Event(), threading.Event()  # drain: SIGUSR1 from dvc-cluster up as the run stops
+    thread = threading.Thread(target=service.run, args=(stop, drain), daemon=True)
     thread.start()
     context = zmq.Context()
     pusher = context.socket(zmq.PUSH)
     pusher.connect(cluster.trajectories)
+    meta = {"actor_id": 0, "episodes": []}
     for seq in range(1, 7):  # 4 fill the RER (b_M = 4), 2 wait in the socket: the replay stops reading
-        pusher.send_multipart(encode("trajectory", batch().arrays(), {"actor_id": 0, "episodes": []}, seq, "actor"))
-    pusher.send_multipart(encode("trajectory", batch().arrays(), {"actor_id": 0, "episodes": []}, 7,
-                                 "actor")[:-1])  # truncated, refused when it is read: rejected, not in flight
+        pusher.send_multipart(encode("trajectory", batch().arrays(), meta, seq, "actor"))
     assert wait_until(lambda: service.m_received._value.get() == 4)
     time.sleep(0.3)
     assert service.m_in_flight_at_stop._value.get() == 0  # while it runs, they wait (back-pressure)
+    drain.set()  # the run stops: what the actors flush is taken in and counted
+    assert wait_until(lambda: service.m_in_flight_at_stop._value.get() == 2)
     stop.set()
+    pusher.send_multipart(encode("trajectory", batch().arrays(), meta, 7, "actor"))  # flushed as the actor stops
+    pusher.send_multipart(encode("trajectory", batch().arrays(), meta, 8, "actor")[:-1])  # truncated: rejected
     thread.join(timeout=10)
     assert not thread.is_alive()
-    assert service.m_in_flight_at_stop._value.get() == 2
+    assert service.m_in_flight_at_stop._value.get() == 3
     assert service.m_rejected_trajectories.labels(reason="truncated")._value.get() == 1
     assert service.m_received._value.get() == 4 and service.replay.occupancy == 4
     pusher.close(linger=0)

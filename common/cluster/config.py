@@ -98,9 +98,9 @@ class ClusterConfig:
     """SIGTERM, then SIGKILL after this long: every process is gone within it."""
     stop_flush_s: float = 0.5
     """At a stop, how long an actor waits for the trajectory batches it queued to leave (LINGER on its
-    close), and how long the replay, stopped together with the actors, goes on reading after the last
-    one arrived (at most stop_timeout_s / 2 in all); what arrives then is counted as in flight at the
-    stop (``batches_in_flight_at_stop`` in summary.json), not lost, and not stored."""
+    close), and how long the replay, told first that the run stops, goes on reading after the last one
+    arrived (at most stop_timeout_s / 2 after its own SIGTERM); what arrives then is counted as in flight
+    at the stop (``batches_in_flight_at_stop`` in summary.json), not lost, and not stored."""
     stall_timeout_s: float = 300.0
     """The coordinator fails a run whose env steps have not moved for this long (every actor blocked:
     a replay gone for good, a learner that takes nothing), instead of waiting forever."""

@@ -42,9 +42,10 @@ from disastervc.services.coordinator.scrape import ClusterView, parse_samples, s
 from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
 
 log = logging.getLogger(__name__)
-STOP_ORDER = (("actor", "replay"), "learner")
-"""The actors and the replay stop together: the actors make no new batch and flush what they queued,
-which the replay reads and counts as in flight at the stop (cluster.stop_flush_s); then the learner."""
+STOP_ORDER = ("actor", "learner", "replay")
+DRAIN_FIRST = ("replay",)
+"""Told the run stops before the actors' SIGTERM: the replay reads what they flush and counts it as in
+flight at the stop (cluster.stop_flush_s), while they make no new batch; it stops last."""
 TIMELINE_FILE = "timeline.jsonl"
 """RUN_DIR file of one line per scrape (see ``ClusterRun._write_timeline``)."""
 
@@ -225,7 +226,7 @@ class ClusterRun:
         try:
             failed = self._watch(supervisor, specs, stop)
         finally:
-            supervisor.stop(STOP_ORDER, self.cluster.stop_timeout_s)
+            supervisor.stop(STOP_ORDER, self.cluster.stop_timeout_s, drain_first=DRAIN_FIRST)
             self.metrics.stop()
         summary = self._summary(supervisor, time.perf_counter() - started, failed)
         # the same field as dvc-train's summary: "budget", the signal's name, or "failed"

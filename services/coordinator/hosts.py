@@ -43,14 +43,17 @@ coordinator reads into summary.json; a process on an SSH host writes none (its h
 REMOTE_WRAPPER = r"""
 grace_ticks=$1; shift
 exec 3<&0 </dev/null
+trap '' USR1  # inherited as ignored until the service installs its own handler
 "$@" &
 pid=$!
+trap - USR1
 tick=0.5
 while kill -0 "$pid" 2>/dev/null; do
     if read -r -t "$tick" line <&3; then
         case $line in
             TERM) kill -TERM "$pid" 2>/dev/null; tick=0.1 ;;
             KILL) kill -KILL "$pid" 2>/dev/null; tick=0.1 ;;
+            USR1) kill -USR1 "$pid" 2>/dev/null ;;
         esac
     elif [ $? -le 128 ]; then
         kill -TERM "$pid" 2>/dev/null
@@ -65,7 +68,7 @@ while kill -0 "$pid" 2>/dev/null; do
 done
 wait "$pid"
 """
-"""Runs ``"$@"`` with stdin lines TERM / KILL as signals, and SIGTERM then SIGKILL (after
+"""Runs ``"$@"`` with stdin lines TERM / KILL / USR1 as signals, and SIGTERM then SIGKILL (after
 ``grace_ticks`` x 0.2 s) at end of input; exits with the service's status. A read times out every
 0.5 s (0.1 s once asked to stop) so that the service exiting is noticed."""
 

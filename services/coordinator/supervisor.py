@@ -1,8 +1,8 @@
 """Child processes of a run: start, watch, restart with backoff within a budget, stop in order.
 
 Children run in their own sessions, so a Ctrl-C in the terminal reaches only the coordinator, which
-then stops them in a chosen order (the actors and the replay together, so the replay takes in what the
-actors still had queued, then the learner): SIGTERM, then SIGKILL after a timeout.
+then stops them in a chosen order (actors, learner, replay): SIGTERM, then SIGKILL after a timeout. The
+replay is told first (SIGUSR1) that the run is stopping, so it takes in what the actors still flush.
 
 A process on another host is its local ``ssh`` child (``ProcessSpec.remote``): it is signalled
 through the SSH session, by the lines ``TERM`` / ``KILL`` on its stdin that the remote wrapper
@@ -34,6 +34,11 @@ log = logging.getLogger(__name__)
 REMOTE_KILL_WAIT_S = 2.0
 """After asking a remote process to SIGKILL, how long its ssh gets to report the exit."""
 PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+DRAIN_SIGNAL = signal.SIGUSR1
+"""Sent to the replay as the run stops, before the actors' SIGTERM: an orderly stop, not a fault, so it
+reads on what the actors flush (a replay that gets SIGTERM alone exits at once, as before a restart)."""
+REMOTE_SIGNAL_LINES: dict[int, bytes] = {signal.SIGKILL: b"KILL\n", DRAIN_SIGNAL: b"USR1\n"}
+"""What the remote wrapper reads as each signal (any other: TERM)."""
 FINISHING_SERVICES = frozenset({"actor"})
 """Services that may exit 0 on their own (an actor that reached --max-env-steps); any other exit of a
 replay or learner while the run goes on is restarted."""
@@ -49,6 +54,9 @@ def parent_death_signal() -> Callable[[], None] | None:
     parent = os.getpid()
 
     def arm() -> None:
+        # held until the replay has its handler (it unblocks it then): a SIGUSR1 that came while the
+        # child was starting would end it, as the default action of SIGUSR1 does
+        signal.pthread_sigmask(signal.SIG_BLOCK, {DRAIN_SIGNAL})
         if prctl(PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
             os._exit(126)
         if os.getppid() != parent:  # the coordinator died before the call: no signal will come
@@ -183,13 +191,17 @@ class Supervisor:
     def running(self) -> int:
         return sum(m.popen is not None and m.popen.poll() is None for m in self.processes.values())
 
-    def stop(self, order: tuple[str | tuple[str, ...], ...], timeout_s: float) -> None:
-        """SIGTERM the services of each step of ``order`` (a kind, or kinds stopped together), waiting
-        for each step, SIGKILL stragglers; every child is gone when this returns."""
+    def stop(self, order: tuple[str, ...], timeout_s: float, drain_first: tuple[str, ...] = ()) -> None:
+        """SIGTERM the services of each kind in ``order`` (waiting for each kind), SIGKILL stragglers;
+        every child is gone when this returns. The services of ``drain_first`` get SIGUSR1 before anything
+        else: the run is stopping (the replay then takes in what the actors still send, see
+        :data:`DRAIN_SIGNAL`)."""
         deadline = time.monotonic() + timeout_s
-        for step in order:
-            kinds = (step,) if isinstance(step, str) else step
-            group = [m for m in self.processes.values() if m.spec.service in kinds]
+        for managed in self.processes.values():
+            if managed.spec.service in drain_first:
+                self._signal(managed, DRAIN_SIGNAL)
+        for service in order:
+            group = [m for m in self.processes.values() if m.spec.service == service]
             for managed in group:
                 self._signal(managed, signal.SIGTERM)
             per_kind = max(0.5, (deadline - time.monotonic()) / max(1, len(order)))
@@ -218,7 +230,7 @@ class Supervisor:
         if managed.popen is None or managed.popen.poll() is not None:
             return
         if managed.spec.remote and managed.popen.stdin is not None:
-            line = b"KILL\n" if number == signal.SIGKILL else b"TERM\n"
+            line = REMOTE_SIGNAL_LINES.get(number, b"TERM\n")
             with contextlib.suppress(OSError):  # BrokenPipeError: the session just ended
                 managed.popen.stdin.write(line)
                 managed.popen.stdin.flush()

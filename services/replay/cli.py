@@ -14,7 +14,14 @@ from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.wire.bounds import bounds_for_run
 from disastervc.services.options import service_options, split_flags
 from disastervc.services.replay.service import ReplayService
-from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process, write_final_metrics
+from disastervc.services.runtime import (
+    DrainRequest,
+    StopSignal,
+    binding_endpoints,
+    load_settings,
+    start_process,
+    write_final_metrics,
+)
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -37,7 +44,8 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
                                     bounds=bounds_for_run(settings.train, settings.cluster, scene))
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
-    service.run(StopSignal(announce="stopping the replay").install())
+    drain = DrainRequest().install()  # dvc-cluster up: the run is stopping, take in what the actors flush
+    service.run(StopSignal(announce="stopping the replay").install(), drain)
     write_final_metrics(metrics, flags.get("final_metrics"))
     metrics.stop()
     sys.exit(0)

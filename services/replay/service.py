@@ -28,11 +28,12 @@ actor, or one with many connections, cannot starve the others, and the intake ne
 sake. The actor id is the one the message carries, checked to be in range, not authenticated: under
 CURVE only holders of an actor key can send at all.
 
-A stop is orderly: the coordinator stops the replay together with the actors, and the replay reads on
-until no trajectory has come for ``cluster.stop_flush_s`` (the actors' queued batches flush into it
-while they stop). What arrives then is checked and counted as in flight at the stop
-(``dvc_trajectory_batches_in_flight_at_stop_total``), not stored, so summary.json does not report it
-as lost.
+A stop is orderly: ``dvc-cluster up`` first tells the replay that the run is stopping (SIGUSR1, see
+:class:`~disastervc.services.runtime.DrainRequest`), then stops the actors, which flush what they queued,
+and the replay last; from SIGUSR1 on it reads every trajectory that arrives, and after its SIGTERM until
+none has come for ``cluster.stop_flush_s``. What arrives then is decoded and counted as in flight at the
+stop (``dvc_trajectory_batches_in_flight_at_stop_total``), not stored, so summary.json does not report it
+as lost. A SIGTERM alone (someone else's, while the run goes on) ends the replay at once.
 """
 
 from __future__ import annotations
@@ -125,6 +126,7 @@ class ReplayService:
         self.flooders: OrderedDict[bytes, None] = OrderedDict()
         self.intake: FairIntake[TrajectoryBatch] = FairIntake(cluster.intake_window_batches, cluster.intake_max_share)
         self.next_batch_id = 0
+        self.arrived_at_stop = 0
         limits = bounds.decode_limits(self.obs_shape, n_action_components) if bounds else None
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components, limits)
         self.request_schema = batch_request_schema()
@@ -163,7 +165,10 @@ class ReplayService:
             "dvc_replay_requests_dropped_total", "Waiting requests dropped with their connection (full_pipe: it "
             "asks and does not read; gone: it disconnected).", ("reason",))
 
-    def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
+    def run(self, stop, drain=None) -> None:  # noqa: ANN001 - StopSignal or threading.Event; DrainRequest
+        """Serve until ``stop``. Once ``drain`` is set (the run is stopping: the actors stop and flush),
+        every trajectory that arrives is counted as in flight at the stop instead of stored, and after
+        ``stop`` the replay reads on until they stop coming; without it, ``stop`` ends it at once."""
         with_trajectories, requests_only = zmq.Poller(), zmq.Poller()
         with_trajectories.register(self.pull, zmq.POLLIN)
         for poller in (with_trajectories, requests_only):
@@ -171,45 +176,47 @@ class ReplayService:
         log.info("replay: trajectories on %s, batches on %s, b_M=%d b_K=%d", self.cluster.trajectories,
                  self.cluster.batches, self.replay.capacity, self.replay.max_uses)
         while not stop.is_set():
+            stopping = drain is not None and drain.is_set()
             # while full, do not even poll the trajectories: they wait in the socket (back-pressure)
-            poller = with_trajectories if self._has_room() else requests_only
-            set_aside_fits = bool(len(self.intake)) and self._has_room()  # a set-aside batch can go in now
+            poller = with_trajectories if stopping or self._has_room() else requests_only
+            set_aside_fits = not stopping and bool(len(self.intake)) and self._has_room()
             ready = dict(poller.poll(timeout=0 if set_aside_fits else 100))
-            if self.pull in ready or set_aside_fits:
+            if stopping:
+                self._count_in_flight(quiet_ms=0, deadline=time.monotonic() + 0.1)  # requests are served too
+            elif self.pull in ready or set_aside_fits:
                 self._drain_trajectories()
             if self.router in ready:
                 self._drain_requests()
             self._answer_requests()
-        self._drain_at_stop()
+        if drain is not None and drain.is_set():
+            self._drain_at_stop()
+        self.m_in_flight_at_stop.inc(len(self.intake.drain()))  # arrived, never stored
         self.close()
 
-    def _drain_at_stop(self) -> None:
-        """Read the trajectories that still arrive (the actors stop at the same time and flush what they
-        queued) until none has come for ``stop_flush_s``, within ``stop_timeout_s / 2``; each one that
-        decodes is counted as in flight at the stop (not validated further: it is not stored), one that
-        does not as rejected."""
-        started = time.monotonic()
-        quiet_ms = int(self.cluster.stop_flush_s * 1000)
-        deadline = started + self.cluster.stop_timeout_s / 2
-        arrived, cut_short = 0, True
+    def _count_in_flight(self, quiet_ms: int, deadline: float) -> None:
+        """Read trajectories until none comes within ``quiet_ms`` (0: only those already there) or until
+        ``deadline``: each one that decodes is counted as in flight at the stop (not validated further: it
+        is not stored), one that does not as rejected."""
         while time.monotonic() < deadline:
             frames = recv_message(self.pull, min(quiet_ms, max(int((deadline - time.monotonic()) * 1000), 0)),
                                   copy=False)
             if frames is None:
-                cut_short = time.monotonic() >= deadline
-                break
+                return
             if self._decoded(frames) is not None:
                 self.m_in_flight_at_stop.inc()
-                arrived += 1
-        set_aside = len(self.intake.drain())  # arrived, never stored: in flight at the stop too
-        self.m_in_flight_at_stop.inc(set_aside)
-        arrived += set_aside
-        if cut_short:
+                self.arrived_at_stop += 1
+
+    def _drain_at_stop(self) -> None:
+        """After the stop: read on until no trajectory has come for ``stop_flush_s`` (the actors have
+        stopped and flushed), within ``stop_timeout_s / 2``."""
+        started = time.monotonic()
+        deadline = started + self.cluster.stop_timeout_s / 2
+        self._count_in_flight(int(self.cluster.stop_flush_s * 1000), deadline)
+        if time.monotonic() >= deadline:
             log.warning("replay: trajectories still arriving after %.1f s of stopping (stop_timeout_s / 2): what "
                         "is left in the sockets is reported as lost", time.monotonic() - started)
-        if arrived:
-            log.info("replay: %d trajectory batches arrived while stopping, in %.2f s (in flight at the stop, "
-                     "not stored)", arrived, time.monotonic() - started)
+        log.info("replay: %d trajectory batches arrived while the run stopped (in flight at the stop, not stored)",
+                 self.arrived_at_stop)
 
     def _has_room(self) -> bool:
         """Take a new batch only into a free slot (Algorithm 2: a batch is replaced once it reached b_K
