@@ -195,7 +195,7 @@ def test_checkpoint_round_trips_through_weights_only_load(name, tiny_envs):
     assert learner.update(next_batch) == fresh.update(next_batch)  # optimizer state came along too
     rebuilt = Learner.from_state_dict(state)
     assert rebuilt.config == learner.config
-    evaluator = ActorPolicy.from_checkpoint(state)
+    evaluator = ActorPolicy.from_learner_state(state)
     assert evaluator.version == state["counters"]["weight_version"]
     greedy_a, _ = evaluator.act(batch.obs[0], greedy=True)
     reference = ActorPolicy(learner.obs_shape, learner.n_uvs, learner.action_dims, learner.config)
@@ -219,10 +219,10 @@ def test_checkpoints_of_the_first_observation_encoding_are_refused(tiny_envs):
         with pytest.raises(ValueError, match="first observation encoding"):
             make_learner("impact", {}, envs)[0].load_state_dict(old)
         with pytest.raises(ValueError, match="first observation encoding"):
-            ActorPolicy.from_checkpoint(old)
-    assert ActorPolicy.from_checkpoint(plain.state_dict()).version == plain.weight_version
+            ActorPolicy.from_learner_state(old)
+    assert ActorPolicy.from_learner_state(plain.state_dict()).version == plain.weight_version
     with pytest.raises(ValueError, match="format 7"):
-        ActorPolicy.from_checkpoint({**plain.state_dict(), "format": 7})
+        ActorPolicy.from_learner_state({**plain.state_dict(), "format": 7})
 
 
 def test_policy_acts_reproducibly_and_validates_weights(tiny_envs):

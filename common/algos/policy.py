@@ -73,9 +73,9 @@ class ActorPolicy:
         self.version = int(version)
 
     @classmethod
-    def from_checkpoint(cls, state: dict[str, Any], device: str | torch.device = "cpu") -> ActorPolicy:
-        """The acting model of a :meth:`Learner.state_dict` checkpoint (e.g. ``torch.load(path,
-        weights_only=True)``), with the checkpoint's weight version, for evaluation."""
+    def from_learner_state(cls, state: dict[str, Any], device: str | torch.device = "cpu") -> ActorPolicy:
+        """The acting model of a :meth:`Learner.state_dict` (a checkpoint file's ``"learner"`` entry), with
+        its weight version, for evaluation."""
         check_checkpoint_format(state)
         policy = cls(state["obs_shape"], state["n_uvs"], state["action_dims"],
                      AlgoConfig.from_dict(state["config"]), device=device)

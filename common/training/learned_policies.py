@@ -87,7 +87,7 @@ def load_learned_policy(algo: str, checkpoint: Path, device: str = "cpu", greedy
         raise PolicyError(f"checkpoint {checkpoint} was trained with {trained!r}, not {algo!r}")
     resolved = ("cuda" if torch.cuda.is_available() else "cpu") if device == "auto" else device
     scene = f" (scene {document['scene']!r})" if isinstance(document.get("scene"), str) else ""
-    return LearnedPolicy(ActorPolicy.from_checkpoint(document["learner"], device=resolved), greedy=greedy,
+    return LearnedPolicy(ActorPolicy.from_learner_state(document["learner"], device=resolved), greedy=greedy,
                          source=f"checkpoint {checkpoint}{scene}")
 
 

@@ -364,7 +364,7 @@ class ClusterRun:
         result: dict[str, Any] = {"updates": int(counters["updates"]),
                                   "weight_version": int(counters["weight_version"]), "checkpoint": str(path)}
         if self.train.eval_episodes > 0:
-            policy = ActorPolicy.from_checkpoint(document["learner"])
+            policy = ActorPolicy.from_learner_state(document["learner"])
             scene = load_scene(self.train.scene)
             sampled, greedy = (evaluate_actor_policy(policy, scene, self.train.eval_episodes, self.train.sim_params,
                                                      seed=self.train.seed, greedy=mode, algo=self.train.algo).means()
