@@ -22,7 +22,12 @@ from disastervc.common.config.loader import ConfigError, load_config_file
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.wire.security import generate_keys
 from disastervc.services.coordinator.cluster import ClusterRun, loopback_endpoints
-from disastervc.services.coordinator.hosts import REMOTE_WRAPPER, host_check_command, remote_command
+from disastervc.services.coordinator.hosts import (
+    REMOTE_WRAPPER,
+    final_metrics_from_log,
+    host_check_command,
+    remote_command,
+)
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
 
@@ -137,6 +142,28 @@ def test_remote_command_writes_the_config_and_passes_appended_flags(tmp_path):
     finally:
         close(shell)
     assert json.loads(config.read_text()) == json.loads(text)
+
+
+def test_a_remote_process_s_final_metrics_come_back_on_its_session(tmp_path):
+    """The service writes its final metrics on its host's disk; the wrapper prints them after it ended
+    (the coordinator reads the last block from the session's log) and keeps its exit status."""
+    final = tmp_path / "run" / "metrics" / "actor0.final.prom"
+    writer = ("import pathlib, sys; path = pathlib.Path(sys.argv[1]); path.parent.mkdir(parents=True); "
+              "path.write_text('dvc_env_steps_total 42.0\\n'); print('ran'); sys.exit(4)")
+    config = tmp_path / "run" / "process-config" / "actor0.json"
+    command = remote_command((PYTHON, "-c", writer, str(final)), config, "{}", None, grace_s=1.0,
+                             final_metrics=final)
+    shell = subprocess.Popen(["sh", "-c", command], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True)
+    try:
+        assert shell.wait(timeout=30) == 4, shell.stderr.read()
+        earlier = "an earlier run's block\n# dvc-final-metrics begin\nold 1\n# dvc-final-metrics end\n"
+        log = earlier + shell.stdout.read()
+    finally:
+        close(shell)
+    assert log.splitlines()[4] == "ran"
+    assert final_metrics_from_log(log) == "dvc_env_steps_total 42.0\n"
+    assert not final.exists() and final_metrics_from_log("no block") is None
 
 
 def close(process: subprocess.Popen) -> None:

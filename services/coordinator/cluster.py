@@ -35,6 +35,7 @@ from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.hosts import (
     FINAL_METRICS_SUFFIX,
     check_remote_hosts,
+    final_metrics_from_log,
     plan_processes,
     process_spec,
 )
@@ -286,16 +287,23 @@ class ClusterRun:
         timeline.flush()
 
     def _fold_final_metrics(self, supervisor: Supervisor) -> None:
-        """Each local process's metrics as it ended (its --final-metrics file) replace its last scrape,
-        so summary.json counts what the processes did until they stopped, not until a scrape before."""
-        for name in supervisor.processes:
+        """Each process's metrics as it ended (its --final-metrics file, or for a remote one the copy its
+        wrapper printed into its log) replace its last scrape, so summary.json counts what the processes
+        did until they stopped, not until a scrape before."""
+        for name, managed in supervisor.processes.items():
             path = self.run_dir / "metrics" / f"{name}{FINAL_METRICS_SUFFIX}"
+            text: str | None = None
             if path.is_file():
                 text = path.read_text()
+                path.unlink()
+            elif managed.spec.remote and managed.spec.log_path.is_file():  # printed back by its wrapper
+                with managed.spec.log_path.open("rb") as log_file:
+                    log_file.seek(managed.log_offset)  # the latest start's output: never an earlier one's
+                    text = final_metrics_from_log(log_file.read().decode(errors="replace"))
+            if text is not None:
                 self.last_metrics_text[name] = text
                 self.view.update(name, parse_samples(text))
                 self.final_counters.add(name)
-                path.unlink()
 
     def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
         self._fold_final_metrics(supervisor)
@@ -325,8 +333,8 @@ class ClusterRun:
 
     def _process_report(self, supervisor: Supervisor) -> dict[str, Any]:
         """Per process: pids it ran as, exit codes, restarts, and key values of the metrics it ended with
-        (``counters``: "final"; a process on an SSH host: "last_scrape", of its last scrape), whose full
-        text is kept in RUN_DIR/metrics/NAME.prom."""
+        (``counters``: "final"; "last_scrape" where none came back, e.g. a remote process that was killed),
+        whose full text is kept in RUN_DIR/metrics/NAME.prom."""
         folder = self.run_dir / "metrics"
         folder.mkdir(exist_ok=True)
         report: dict[str, Any] = {}

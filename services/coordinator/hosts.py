@@ -39,7 +39,11 @@ SSH_BASE_OPTIONS = ("-T", "-o", "BatchMode=yes", "-o", "ServerAliveInterval=5", 
 PROCESS_CONFIG_DIR = "process-config"
 FINAL_METRICS_SUFFIX = ".final.prom"
 """RUN_DIR/metrics/NAME.final.prom: a process's metrics as it ended (``--final-metrics``), which the
-coordinator reads into summary.json; a process on an SSH host writes none (its host's disk)."""
+coordinator reads into summary.json. On an SSH host the file is on that host's disk: the remote wrapper
+prints it onto the session's stdout after the process ended, between :data:`FINAL_METRICS_BEGIN` and
+:data:`FINAL_METRICS_END`, and the coordinator reads the last such block from RUN_DIR/logs/NAME.stdout."""
+FINAL_METRICS_BEGIN = "# dvc-final-metrics begin"
+FINAL_METRICS_END = "# dvc-final-metrics end"
 REMOTE_WRAPPER = r"""
 grace_ticks=$1; shift
 exec 3<&0 </dev/null
@@ -67,9 +71,18 @@ while kill -0 "$pid" 2>/dev/null; do
     fi
 done
 wait "$pid"
+status=$?
+if [ -n "${DVC_FINAL_METRICS:-}" ] && [ -f "$DVC_FINAL_METRICS" ]; then
+    echo "# dvc-final-metrics begin"
+    cat "$DVC_FINAL_METRICS"
+    echo "# dvc-final-metrics end"
+    rm -f "$DVC_FINAL_METRICS"
+fi
+exit "$status"
 """
 """Runs ``"$@"`` with stdin lines TERM / KILL / USR1 as signals, and SIGTERM then SIGKILL (after
-``grace_ticks`` x 0.2 s) at end of input; exits with the service's status. A read times out every
+``grace_ticks`` x 0.2 s) at end of input; exits with the service's status, after printing the file
+``$DVC_FINAL_METRICS`` names (the service's final metrics) between the FINAL_METRICS markers. A read times out every
 0.5 s (0.1 s once asked to stop) so that the service exiting is noticed."""
 
 
@@ -120,9 +133,9 @@ def _planned(cluster: ClusterConfig, run_dir: Path, host: HostConfig, name: str,
         args += ("--actor-id", name[len("actor"):])
     if service == "learner" and synchronous:
         args += ("--synchronous",)
-    if not host.remote:  # remote logs come back through ssh's stdout; its final metrics stay there
-        args += ("--log-file", str(run_dir / "logs" / f"{name}.log"),
-                 "--final-metrics", str(run_dir / "metrics" / f"{name}{FINAL_METRICS_SUFFIX}"))
+    args += ("--final-metrics", str(final_metrics_path(run_dir, name)))  # remote: printed back by the wrapper
+    if not host.remote:  # remote logs come back through ssh's stdout
+        args += ("--log-file", str(run_dir / "logs" / f"{name}.log"))
     return PlannedProcess(name, service, host, args, metrics_port, process_cluster(cluster, host), config_path)
 
 
@@ -137,7 +150,8 @@ def process_spec(planned: PlannedProcess, config_text: str, run_dir: Path, grace
     if not host.remote:
         return ProcessSpec(planned.name, planned.service, argv, log_path, planned.metrics_port, address,
                            restart_extra=restart_extra, cwd=host.workdir)
-    command = remote_command(argv, planned.config_path, config_text, host.workdir, grace_s)
+    command = remote_command(argv, planned.config_path, config_text, host.workdir, grace_s,
+                             final_metrics_path(run_dir, planned.name))
     return ProcessSpec(planned.name, planned.service, ssh_argv(host, command), log_path, planned.metrics_port,
                        address, restart_extra=restart_extra, remote=host.destination)
 
@@ -147,8 +161,21 @@ def ssh_argv(host: HostConfig, remote_command_text: str) -> tuple[str, ...]:
     return ("ssh", *SSH_BASE_OPTIONS, *host.ssh_options, "--", host.destination, remote_command_text)
 
 
+def final_metrics_path(run_dir: Path, name: str) -> Path:
+    return run_dir / "metrics" / f"{name}{FINAL_METRICS_SUFFIX}"
+
+
+def final_metrics_from_log(log_text: str) -> str | None:
+    """The last block of final metrics a remote wrapper printed into a process's stdout log, if any."""
+    begin = log_text.rfind(FINAL_METRICS_BEGIN + "\n")
+    end = log_text.find(FINAL_METRICS_END, begin)
+    if begin < 0 or end < 0:
+        return None
+    return log_text[begin + len(FINAL_METRICS_BEGIN) + 1:end]
+
+
 def remote_command(argv: tuple[str, ...], config_path: Path, config_text: str, workdir: str | None,
-                   grace_s: float) -> str:
+                   grace_s: float, final_metrics: Path | None = None) -> str:
     """The command line the remote login shell runs: write the process's config file (the run
     directory is the same absolute path on every host), then run ``argv`` under REMOTE_WRAPPER.
     Anything ssh appends (the supervisor's restart flags) becomes more arguments of ``argv``."""
@@ -156,7 +183,8 @@ def remote_command(argv: tuple[str, ...], config_path: Path, config_text: str, w
     steps = [f"cd {quote(workdir)}"] if workdir else []
     steps += [f"mkdir -p {quote(str(config_path.parent))}",
               f"printf '%s\\n' {quote(config_text)} > {quote(str(config_path))}",
-              " ".join(["exec", "bash", "-c", quote(REMOTE_WRAPPER), "dvc-remote", str(max(1, round(grace_s * 5))),
+              " ".join([*([f"DVC_FINAL_METRICS={quote(str(final_metrics))}"] if final_metrics else []),
+                        "exec", "bash", "-c", quote(REMOTE_WRAPPER), "dvc-remote", str(max(1, round(grace_s * 5))),
                         *map(quote, argv)])]
     return " && ".join(steps)
 

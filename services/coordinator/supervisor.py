@@ -92,6 +92,8 @@ class ManagedProcess:
     pids: list[int] = field(default_factory=list)
     finished: bool = False
     """Exited 0 on its own (e.g. an actor that reached --max-env-steps): not restarted."""
+    log_offset: int = 0
+    """Where the latest start's output begins in ``spec.log_path`` (every start appends to it)."""
 
 
 class StallWatchdog:
@@ -135,6 +137,7 @@ class Supervisor:
         spec = managed.spec
         spec.log_path.parent.mkdir(parents=True, exist_ok=True)
         with open(spec.log_path, "ab") as log_file:
+            managed.log_offset = log_file.tell()
             argv = list(spec.argv) + (list(spec.restart_extra) if managed.restarts else [])
             # a remote process's stdin is the control channel of its wrapper (TERM / KILL, EOF)
             managed.popen = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
