@@ -38,13 +38,15 @@ class ServiceSettings:
     cluster: ClusterConfig
 
 
-def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster_flags: dict[str, Any]
+def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster_flags: dict[str, Any],
+                  algo_flags: dict[str, Any] | None = None, sim_flags: dict[str, Any] | None = None
                   ) -> ServiceSettings:
-    """``--config`` then flags (None = unset) into validated settings. A bad [train] setting or flag is
-    a usage error (exit status 2); a [cluster] one, such as missing CURVE keys, a ClickException (1)."""
+    """``--config`` then flags (None = unset; ``algo_flags`` from ``--set``, ``sim_flags`` from ``--param``)
+    into validated settings. A bad [train] setting or flag is a usage error (exit status 2); a [cluster]
+    one, such as missing CURVE keys, a ClickException (1)."""
     try:
         document = load_config_file(config_file) if config_file else {}
-        train = resolve_train_config(config_file, train_flags, {}, {})
+        train = resolve_train_config(config_file, train_flags, algo_flags or {}, sim_flags or {})
     except (ConfigError, ValueError, TypeError) as exc:
         raise click.UsageError(str(exc)) from None
     run_dir = Path(train.run_dir)

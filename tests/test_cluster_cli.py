@@ -33,6 +33,15 @@ def test_a_non_empty_run_dir_is_refused_before_anything_starts(tmp_path: Path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["summary.json"]  # no logs/, no config.json
 
 
+def test_set_and_param_reach_the_run_and_a_bad_one_is_a_usage_error(tmp_path: Path):
+    bad = CliRunner().invoke(main, ["up", "--scene", "tiny", "--run-dir", str(tmp_path / "a"), "--set", "lr=abc"])
+    assert bad.exit_code == 2 and "lr" in bad.output, bad.output
+    unknown = CliRunner().invoke(main, ["up", "--scene", "tiny", "--run-dir", str(tmp_path / "b"),
+                                        "--param", "snr=3"])
+    assert unknown.exit_code == 2 and "snr" in unknown.output, unknown.output
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
 def _updates(run_dir: Path) -> int:
     timeline = run_dir / "timeline.jsonl"
     lines = timeline.read_text().splitlines() if timeline.is_file() else []
@@ -67,7 +76,7 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
                         .replace("city-earthquake", "tiny").replace("runs/main", str(tmp_path / "main")))
     assert words[:2] == ["dvc-cluster", "up"]
     command = [sys.executable, "-m", "disastervc.services.coordinator", *words[1:], "--eval-episodes", "1",
-               "--quiet"]
+               "--quiet", "--set", "entropy_weight=0.02", "--param", "T=40"]
     event_files = []
     for _ in range(2):
         result = subprocess.run(command, capture_output=True, text=True, timeout=240)
@@ -75,6 +84,8 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
         event_files.append(len(list((tmp_path / "main" / "tb").iterdir())))
     summary = json.loads((tmp_path / "main" / "summary.json").read_text())
     assert summary["stopped_by"] == "budget" and summary["env_steps"] >= 2400
+    settings = json.loads((tmp_path / "main" / "config.json").read_text())
+    assert settings["algo"]["entropy_weight"] == 0.02 and settings["sim"]["T"] == 40
     assert set(SUMMARY_KEYS) <= set(summary)  # the schema dvc-train writes too
     # the counters are those the processes ended with, the per-process ones and the totals alike
     processes = summary["processes"]

@@ -11,11 +11,13 @@ from typing import Any
 import click
 
 from disastervc.common.algos.config import ALGO_NAMES
+from disastervc.common.config.loader import ConfigError
 from disastervc.common.evaluation.evaluate import METRIC_NAMES
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.sim.scene import SceneError, load_scene
 from disastervc.common.telemetry.logging_setup import setup_logging
 from disastervc.common.training.run_dir import RunDirError, claim_run_dir
+from disastervc.common.training.settings import parse_assignments
 from disastervc.common.wire.security import (
     AUTHORIZED_DIR_NAME,
     CLIENT_KEY_NAMES,
@@ -48,6 +50,10 @@ def cluster_options(command):  # noqa: ANN001, ANN201 - a click decorator
         click.option("--seed", type=click.IntRange(min=0)),
         click.option("--device", help="Learner device: cpu, cuda or cuda:N."),
         click.option("--eval-episodes", type=click.IntRange(min=0), help=EVAL_EPISODES_HELP),
+        click.option("--set", "algo_set", multiple=True, metavar="KEY=VALUE",
+                     help="Any AlgoConfig field, over the config's [algo] (repeatable), as dvc-train's --set."),
+        click.option("--param", "sim_set", multiple=True, metavar="KEY=VALUE",
+                     help="Any SimParams field, over the config's [sim] (repeatable), as dvc-train's --param."),
         click.option("--resume", is_flag=True, default=None,
                      help="The learner continues from checkpoints/latest.pth in --run-dir."),
         click.option("--overwrite", is_flag=True,
@@ -67,7 +73,12 @@ def cluster_options(command):  # noqa: ANN001, ANN201 - a click decorator
 def prepare_run(config_file: Path | None, metrics_port: int, fixed_endpoints: bool, quiet: bool,
                 flags: dict[str, Any]) -> ClusterRun:
     overwrite = bool(flags.pop("overwrite", False))
-    settings = load_settings(config_file, flags, {})
+    try:
+        algo_flags = parse_assignments(flags.pop("algo_set", ()), "--set")
+        sim_flags = parse_assignments(flags.pop("sim_set", ()), "--param")
+    except ConfigError as exc:
+        raise click.UsageError(str(exc)) from None
+    settings = load_settings(config_file, flags, {}, algo_flags, sim_flags)
     try:
         load_scene(settings.train.scene)
     except SceneError as exc:
