@@ -26,7 +26,7 @@ from disastervc.common.training.serial import SerialTrainer
 SCENE = "small-city"
 EVAL_EPISODES = 16
 STEPS = 60_000
-OVERRIDES = {"use_mhra": False, "use_pc": False, "normalize_advantages": True}
+OVERRIDES = {"use_mhra": False, "use_pc": False}
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 

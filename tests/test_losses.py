@@ -239,7 +239,7 @@ def test_normalized_advantages_make_the_policy_term_blind_to_the_reward_scale(su
 def test_a_linear_lr_schedule_falls_to_five_percent_and_the_learner_applies_it():
     from disastervc.common.algos.learner import Learner
 
-    constant = make_algo_config("drl-disastervc", lr=1e-3)
+    constant = make_algo_config("drl-disastervc", lr=1e-3, lr_schedule="constant")
     linear = make_algo_config("drl-disastervc", lr=1e-3, lr_schedule="linear")
     assert [constant.lr_at(p) for p in (0.0, 0.5, 2.0)] == [1e-3] * 3
     assert [linear.lr_at(p) for p in (-1.0, 0.0, 0.5, 1.0, 3.0)] == pytest.approx([1e-3, 1e-3, 5.25e-4, 5e-5, 5e-5])
@@ -254,7 +254,7 @@ def test_a_linear_lr_schedule_falls_to_five_percent_and_the_learner_applies_it()
 def test_an_entropy_schedule_falls_linearly_and_the_learner_applies_it():
     from disastervc.common.algos.learner import Learner
 
-    constant = make_algo_config("drl-disastervc", entropy_weight=0.03)
+    constant = make_algo_config("drl-disastervc", entropy_weight=0.03, entropy_final_weight=None)
     falling = make_algo_config("drl-disastervc", entropy_weight=0.03, entropy_final_weight=0.001)
     assert [constant.entropy_weight_at(p) for p in (0.0, 0.5, 2.0)] == [0.03] * 3
     assert [falling.entropy_weight_at(p) for p in (-1.0, 0.0, 0.5, 1.0, 3.0)] == pytest.approx(

@@ -30,10 +30,11 @@ class AlgoConfig:
     """Which preset this config came from (one of ``ALGO_NAMES``); checkpoints are checked against it."""
     lr: float = 7e-4
     """Learning rate of the optimizer (section 6.2)."""
-    lr_schedule: str = "constant"
-    """Beyond the paper: ``"constant"`` (the paper's single lr) or ``"linear"``: lr falls linearly with the
-    run's progress (env steps learned from / the budget) to 5% of ``lr`` at the end, as PPO
-    implementations do, so late updates cannot undo what the policy learned."""
+    lr_schedule: str = "linear"
+    """Beyond the paper, on by default: ``"linear"``: lr falls linearly with the run's progress (env steps
+    learned from / the budget) to 5% of ``lr`` at the end, as PPO implementations do, so late updates
+    cannot undo what the policy learned; ``"constant"`` is the paper's single lr. See
+    docs/results/learning.md for what the learning defaults gave."""
     optimizer: str = "adam"
     """``"adam"`` or ``"rmsprop"`` (IMPALA's choice). Ours: Adam is less sensitive to its epsilon."""
     gamma: float = 0.99
@@ -73,10 +74,10 @@ class AlgoConfig:
     surrogate: str = "gae-vtrace-clip"
     """Policy/value objective: ``"gae-vtrace-clip"`` (eqs 10-12), ``"vtrace"`` (IMPALA, eq 1, policy
     gradient with rho-clipped weights) or ``"nstep"`` (A2C: on-policy n-step returns, no weights)."""
-    normalize_advantages: bool = False
-    """Beyond the paper: divide the policy term's advantages by their standard deviation over the batch
-    (after subtracting their mean), as PPO implementations do, so the policy's step size does not
-    follow the scale of the returns. Off by default (the paper's eq 12 uses eq 11's advantages)."""
+    normalize_advantages: bool = True
+    """Beyond the paper, on by default: divide the policy term's advantages by their standard deviation
+    over the batch (after subtracting their mean), as PPO implementations do, so the policy's step size
+    does not follow the scale of the returns. False gives the paper's eq 12 on eq 11's advantages."""
     shaping_weight: float = 0.0
     """Beyond the paper: potential-based shaping (Ng et al. 1999), F = gamma Phi(s') - Phi(s) added by the
     actor to every reward it sends, with Phi(s) = -shaping_weight * (mean over UVs of the distance to the
@@ -84,12 +85,13 @@ class AlgoConfig:
     without changing which policy is optimal. 0 (default) turns it off; eq 9 stays the env's reward."""
     value_loss_weight: float = 0.5
     """Weight of eq 13 in the total loss. Ours (IMPALA's 0.5)."""
-    entropy_weight: float = 0.01
-    """Weight of the entropy bonus of eq 14 (subtracted). Ours (IMPALA's range)."""
-    entropy_final_weight: float | None = None
-    """Beyond the paper: None (default) keeps ``entropy_weight`` for the whole run; a number makes the
-    weight fall linearly with the run's progress (as ``lr_schedule``'s) from ``entropy_weight`` at the
-    start to this at the end: explore widely early, let the policy settle late."""
+    entropy_weight: float = 0.015
+    """Weight of the entropy bonus of eq 14 (subtracted) at the start of the run. Ours (IMPALA's range)."""
+    entropy_final_weight: float | None = 0.0
+    """Beyond the paper, on by default: the entropy weight falls linearly with the run's progress (as
+    ``lr_schedule``'s) from ``entropy_weight`` at the start to this at the end: explore widely early, let
+    the policy settle late (a constant 0.01 made the policy deterministic by 133k steps on small-city and
+    it stopped improving at zeta 0.55). None keeps ``entropy_weight`` for the whole run."""
     pc_loss_weight: float = 0.05
     """Weight of the pixel-control loss of eq 16. Ours (UNREAL used 0.01 to 0.1)."""
     pc_gamma: float = 0.9
