@@ -14,7 +14,7 @@ from disastervc.common.evaluation import POLICY_FACTORIES, register_policy
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.planners import RandomPolicy
 from disastervc.common.sim import load_scene
-from disastervc.services.evaluator.cli import main, parse_assignments
+from disastervc.services.evaluator.cli import main, parse_options
 
 
 @pytest.fixture
@@ -133,10 +133,10 @@ def test_scene_file_path_works(tmp_path: Path):
     assert json.loads(out.read_text())["scene"] == "tiny"
 
 
-def test_parse_assignments_reads_json_values():
-    assert parse_assignments(("a=1", "b=2.5", "c=true", "d=text", "e= spaced=x"), "--x") == {
+def test_parse_options_reads_json_values():
+    assert parse_options(("a=1", "b=2.5", "c=true", "d=text", "e= spaced=x"), "--x") == {
         "a": 1, "b": 2.5, "c": True, "d": "text", "e": " spaced=x"}
-    assert np.isclose(parse_assignments(("snr0_db=1e1",), "--param")["snr0_db"], 10.0)
+    assert np.isclose(parse_options(("snr0_db=1e1",), "--param")["snr0_db"], 10.0)
 
 
 def test_output_paths_are_checked_before_any_episode_runs(tmp_path: Path):

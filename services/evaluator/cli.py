@@ -9,7 +9,6 @@ Examples::
 
 from __future__ import annotations
 
-import json
 import os
 import signal
 import sys
@@ -32,23 +31,17 @@ from disastervc.common.evaluation import (
 )
 from disastervc.common.sim.scene import Scene, SceneError, load_scene
 from disastervc.common.training.learned_policies import register_learned_policies
-from disastervc.common.training.settings import check_device, check_sim_names
+from disastervc.common.training.settings import check_device, check_sim_names, parse_assignments
 from disastervc.services.options import version_option
 
 
-def parse_assignments(pairs: tuple[str, ...], option: str) -> dict[str, Any]:
-    """``KEY=VALUE`` strings -> dict; a value is parsed as JSON (numbers, true/false) or kept as text."""
-    values: dict[str, Any] = {}
-    for pair in pairs:
-        key, sep, raw = pair.partition("=")
-        if not sep or not key.strip():
-            raise click.BadParameter(f"expected KEY=VALUE, got {pair!r}", param_hint=option)
-        try:
-            value: Any = json.loads(raw)
-        except json.JSONDecodeError:
-            value = raw
-        values[key.strip()] = value
-    return values
+def parse_options(pairs: tuple[str, ...], option: str) -> dict[str, Any]:
+    """``KEY=VALUE`` strings -> dict by the one parser (:func:`~disastervc.common.training.settings.
+    parse_assignments`), its error as a click usage error on ``option``."""
+    try:
+        return parse_assignments(pairs, option)
+    except ConfigError as exc:
+        raise click.BadParameter(str(exc).removeprefix(f"{option} "), param_hint=option) from None
 
 
 def _load_scene_and_params(scene_name: str, overrides: Mapping[str, Any]) -> Scene:
@@ -152,8 +145,8 @@ def main(algo: str, checkpoint: Path | None, scene_name: str, episodes: int, see
     if algo not in POLICY_FACTORIES:
         raise click.BadParameter(f"unknown algorithm {algo!r}; known: {', '.join(sorted(POLICY_FACTORIES))}",
                                  param_hint="--algo")
-    overrides = parse_assignments(params, "--param")
-    options = parse_assignments(policy_options, "--policy-option")
+    overrides = parse_options(params, "--param")
+    options = parse_options(policy_options, "--policy-option")
     scene = _load_scene_and_params(scene_name, overrides)
     _check_output_paths(json_path, render_dir)
     try:
