@@ -22,7 +22,7 @@ from disastervc.common.config.loader import ConfigError, load_config_file
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.wire.security import generate_keys
 from disastervc.services.coordinator.cluster import ClusterRun, loopback_endpoints
-from disastervc.services.coordinator.hosts import (
+from disastervc.services.coordinator.launch import (
     REMOTE_WRAPPER,
     final_metrics_from_log,
     host_check_command,

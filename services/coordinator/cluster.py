@@ -32,7 +32,7 @@ from disastervc.common.training.progress import Progress
 from disastervc.common.training.summary import evaluation_record
 from disastervc.common.wire.security import write_signing_key
 from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
-from disastervc.services.coordinator.hosts import (
+from disastervc.services.coordinator.launch import (
     FINAL_METRICS_SUFFIX,
     check_remote_hosts,
     final_metrics_from_log,

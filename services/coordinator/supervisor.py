@@ -6,7 +6,7 @@ replay is told first (SIGUSR1) that the run is stopping, so it takes in what the
 
 A process on another host is its local ``ssh`` child (``ProcessSpec.remote``): it is signalled
 through the SSH session, by the lines ``TERM`` / ``KILL`` on its stdin that the remote wrapper
-(:data:`disastervc.services.coordinator.hosts.REMOTE_WRAPPER`) turns into signals; killing the
+(:data:`disastervc.services.coordinator.launch.REMOTE_WRAPPER`) turns into signals; killing the
 local ssh closes that stdin, and the wrapper then stops the remote process too.
 
 Children die with the coordinator: each asks the kernel (Linux ``PR_SET_PDEATHSIG``) for a SIGTERM
