@@ -40,3 +40,20 @@ def test_resume_takes_the_previous_checkpoint_when_the_newest_is_unreadable(tmp_
         (tmp_path / name).write_bytes(b"torn")
     with pytest.raises(CheckpointError, match="no readable checkpoint"):
         load_latest_checkpoint(tmp_path)
+
+
+def test_resume_takes_only_a_checkpoint_of_the_same_algorithm_config(tmp_path):
+    from disastervc.common.algos.config import make_algo_config
+    from disastervc.common.training.checkpoint import load_resume_checkpoint
+
+    trained = make_algo_config("drl-disastervc").to_dict()
+    assert load_resume_checkpoint(tmp_path, trained) is None  # nothing to resume: the caller decides
+    save_checkpoint(tmp_path, 3, {"algo": trained, "step": 3})
+    path, document = load_resume_checkpoint(tmp_path, trained)
+    assert document["step"] == 3 and path.name == "latest.pth"
+    other = make_algo_config("drl-disastervc", heads=8, use_pc=False).to_dict()
+    with pytest.raises(CheckpointError, match=r"different algorithm config \(heads 4 there, 8 now, use_pc True"):
+        load_resume_checkpoint(tmp_path, other)
+    save_checkpoint(tmp_path, 4, {"step": 4})  # written without its config
+    with pytest.raises(CheckpointError, match="does not say which algorithm config"):
+        load_resume_checkpoint(tmp_path, trained)

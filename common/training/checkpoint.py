@@ -89,6 +89,28 @@ def load_latest_checkpoint(folder: Path, map_location: str | torch.device = "cpu
     raise CheckpointError(f"no readable checkpoint in {folder}: {'; '.join(errors)}")
 
 
+def load_resume_checkpoint(folder: Path, algo: dict[str, Any], map_location: str | torch.device = "cpu"
+                           ) -> tuple[Path, dict[str, Any]] | None:
+    """What a ``--resume`` continues from, for ``dvc-train`` and the learner service alike: the newest
+    readable checkpoint in ``folder`` (:func:`load_latest_checkpoint`; None when there is none), under
+    the one compatibility rule: it was written with the same algorithm config (``algo``, an
+    ``AlgoConfig.to_dict()``), else CheckpointError naming the settings that differ."""
+    found = load_latest_checkpoint(folder, map_location=map_location)
+    if found is None:
+        return None
+    path, document = found
+    stored = document.get("algo")
+    if stored != algo:
+        if not isinstance(stored, dict):
+            raise CheckpointError(f"--resume: {path} does not say which algorithm config wrote it")
+        differ = sorted(k for k in set(stored) | set(algo) if stored.get(k) != algo.get(k))
+        shown = ", ".join(f"{k} {stored.get(k)!r} there, {algo.get(k)!r} now" for k in differ[:6])
+        raise CheckpointError(f"--resume: {path} was trained with a different algorithm config ({shown}"
+                              f"{', ...' if len(differ) > 6 else ''}): resume with the settings it was "
+                              "trained with, or start a new run")
+    return path, document
+
+
 def latest_checkpoint(folder: Path) -> Path | None:
     """``folder/latest.pth``, the checkpoint this run wrote last, or None. Not the highest-numbered
     file: a folder that held an earlier, longer run would give that run's."""

@@ -20,7 +20,7 @@ from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.algos.rer import RepetitiveReplay
 from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.sim.scene import load_scene
-from disastervc.common.training.checkpoint import load_latest_checkpoint, save_checkpoint
+from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.learned_policies import evaluate_actor_policy
@@ -104,12 +104,11 @@ class SerialTrainer:
         self._broadcast(*self.learner.publish_weights())
 
     def _resume(self) -> None:
-        found = load_latest_checkpoint(self.run_dir / "checkpoints", map_location=self.config.device)
-        if found is None:
+        found = load_resume_checkpoint(self.run_dir / "checkpoints", self.algo.to_dict(),
+                                       map_location=self.config.device)
+        if found is None:  # asked for explicitly, unlike a restarted learner service's resume
             raise FileNotFoundError(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}")
         path, document = found
-        if document.get("algo") != self.algo.to_dict():
-            raise ValueError(f"--resume: {path} was trained with a different algorithm config")
         self.learner.load_state_dict(document["learner"])
         self.env_steps = int(document["env_steps"])
         self.tracker.episodes = int(document["episodes"])

@@ -35,7 +35,7 @@ from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
-from disastervc.common.training.checkpoint import load_latest_checkpoint, save_checkpoint
+from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
@@ -160,8 +160,9 @@ class LearnerService:
         self.m_episode = {name: metrics.create(spec) for name, spec in catalogue.EPISODE_METRICS.items()}
 
     def _resume(self) -> None:
-        found = load_latest_checkpoint(self.run_dir / "checkpoints", map_location=self.train.device)
-        if found is None:
+        found = load_resume_checkpoint(self.run_dir / "checkpoints", self.algo.to_dict(),
+                                       map_location=self.train.device)
+        if found is None:  # a learner restarted before its first checkpoint
             log.warning("--resume: no checkpoint in %s, starting fresh", self.run_dir / "checkpoints")
             return
         path, document = found
