@@ -82,7 +82,7 @@ def main(runs: tuple[Path, ...], labels: tuple[str, ...], references: tuple[str,
     out.parent.mkdir(parents=True, exist_ok=True)
     figure.savefig(out, dpi=110)
     last = max(curve["episode/zeta"][-1][0] for curve in curves.values())
-    marks = list(range(every, last + every, every))
+    marks = list(range(every, last + 1, every))
     click.echo("| run | " + " | ".join(f"{m // 1000}k" for m in marks) + " |")
     click.echo("|---|" + "---:|" * len(marks))
     for name, curve in curves.items():
