@@ -24,6 +24,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -173,6 +174,22 @@ def send_message(sock: zmq.Socket, frames: Sequence[Any], flags: int = 0, *, cop
     except zmq.Again:
         return False
     return True
+
+
+def terminate_context(context: zmq.Context, timeout_s: float) -> bool:
+    """``context.term()`` within ``timeout_s``, once the process's sockets are closed: it returns when
+    libzmq has sent (or, past each socket's linger, dropped) what was queued and released the buffers of
+    zero-copy frames, so the interpreter does not exit while libzmq still holds them (an actor that
+    lingered to flush its batches and then exited without it could die of SIGSEGV). In a daemon thread,
+    so a socket left open cannot hang the exit: False if the time ran out."""
+    done = threading.Event()
+
+    def term() -> None:
+        context.term()
+        done.set()
+
+    threading.Thread(target=term, name="zmq-term", daemon=True).start()
+    return done.wait(timeout_s)
 
 
 def recv_message(sock: zmq.Socket, timeout_ms: int, *, copy: bool = False) -> list[Any] | None:

@@ -9,6 +9,7 @@ from typing import Any
 import click
 
 from disastervc.common.sim.scene import SceneError
+from disastervc.common.wire.sockets import terminate_context
 from disastervc.services.actor.service import ActorService, NoWeightsError
 from disastervc.services.options import service_options, split_flags
 from disastervc.services.runtime import EXIT_NO_WEIGHTS, StopSignal, load_settings, start_process, write_final_metrics
@@ -37,6 +38,12 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
         write_final_metrics(metrics, flags.get("final_metrics"))
         metrics.stop()
         sys.exit(EXIT_NO_WEIGHTS)
+    finally:
+        # the process's sockets are closed: let libzmq finish the lingering sends (and release their
+        # zero-copy buffers) before the interpreter goes away
+        if not terminate_context(service.context, settings.cluster.stop_flush_s + 2.0):
+            log.warning("the ZeroMQ context did not terminate within %.1f s of the stop",
+                        settings.cluster.stop_flush_s + 2.0)
     write_final_metrics(metrics, flags.get("final_metrics"))
     metrics.stop()
     sys.exit(0)
