@@ -56,13 +56,14 @@ def test_make_run_replaces_its_run_dir_as_the_readme_says():
 def test_the_lines_make_run_ends_with_are_the_readmes(capsys):
     summary = {"env_steps": 100020, "updates": 80, "episodes": 240, "weight_version": 41, "wall_s": 420.0,
                "failed": [], "stopped_by": "budget", "zeta": 0.3, "sigma": 0.2, "kappa": 0.3, "xi": 0.0004,
-               "energy_kj": 2000.0}
+               "energy_kj": 2000.0,
+               "evaluation_greedy": {"zeta": 0.1, "sigma": 0.2, "kappa": 0.1, "xi": 0.0001, "energy_kj": 500.0}}
     try:
         report_and_exit(RunResult(summary=summary, run_dir=ROOT / "runs" / "main", interrupted=False))
     except SystemExit as exit_:
         assert exit_.code == 0
     printed = capsys.readouterr().out.splitlines()
-    shown = re.search(r"ends with three lines:\n\n```\n(.*?)```", README, flags=re.S).group(1).splitlines()
+    shown = re.search(r"ends with four lines:\n\n```\n(.*?)```", README, flags=re.S).group(1).splitlines()
     assert [line.split(" ")[0:2] for line in printed] == [line.split(" ")[0:2] for line in shown]
 
 
