@@ -134,9 +134,15 @@ def path_loss_db(distance_m, elevation_deg, channel):
 
 
 @compiled
+def snr_from_loss_db(loss_db, channel):
+    """snr = Psi_tx - omega - Psi_n, all in dB, from eq 2's loss omega."""
+    return channel[5] - loss_db - channel[6]
+
+
+@compiled
 def snr_db(distance_m, elevation_deg, channel):
     """snr = Psi_tx - omega (eq 2) - Psi_n, all in dB."""
-    return channel[5] - path_loss_db(distance_m, elevation_deg, channel) - channel[6]
+    return snr_from_loss_db(path_loss_db(distance_m, elevation_deg, channel), channel)
 
 
 @compiled
@@ -155,7 +161,7 @@ def link_geometry_rows(offset, distance, elevation):
 def channel_rows(distance, elevation, channel, snr, loss):
     for row in range(distance.shape[0]):
         loss[row] = path_loss_db(distance[row], elevation[row], channel)
-        snr[row] = snr_db(distance[row], elevation[row], channel)
+        snr[row] = snr_from_loss_db(loss[row], channel)
 
 
 @compiled
