@@ -88,6 +88,13 @@ TRAJECTORIES_REJECTED = _spec("dvc_trajectory_batches_rejected_total", "counter"
 TRAJECTORIES_DROPPED = _spec("dvc_trajectory_batches_dropped_total", "counter",
                              "Trajectory batches dropped (reason: hwm at the actor, evicted at the replay).",
                              ("reason",))
+TRAJECTORIES_IN_FLIGHT_AT_STOP = _spec(
+    "dvc_trajectory_batches_in_flight_at_stop_total", "counter",
+    "Trajectory batches that reached the replay after its stop began: checked and counted, not stored "
+    "(in flight at the stop, not lost).")
+REPLAY_INTAKE = _spec("dvc_replay_intake_batches_total", "counter",
+                      "Valid trajectory batches by actor and outcome: accepted into the RER, set_aside (the actor "
+                      "was over its share), refused (over its share with one set aside).", ("actor", "outcome"))
 MESSAGES_REJECTED = _spec("dvc_messages_rejected_total", "counter",
                           "Messages of any kind refused (reason = ProtocolError.reason or 'invalid').", ("reason",))
 REPLAY_STORED = _spec("dvc_replay_stored_sequences", "gauge", "Sequences held in the replay buffer.")

@@ -349,7 +349,7 @@ class ClusterRun:
                                 ("weight_version", "dvc_actor_weight_version"),
                                 ("batches_sent", "dvc_trajectory_batches_sent_total"),
                                 ("batches_received", "dvc_trajectory_batches_received_total"),
-                                ("batches_in_flight_at_stop", "dvc_trajectory_batches_in_flight_at_stop_total"),
+                                ("batches_in_flight_at_stop", catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP.name),
                                 ("batches_served", "dvc_replay_batches_served_total")):
                 if metric in samples:
                     entry[key] = total(samples, metric)

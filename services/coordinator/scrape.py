@@ -9,7 +9,7 @@ from dataclasses import dataclass, field
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from disastervc.common.telemetry.metrics import EPISODE_GAUGE_SCALE, EPISODE_METRICS
+from disastervc.common.telemetry.metrics import EPISODE_GAUGE_SCALE, EPISODE_METRICS, TRAJECTORIES_IN_FLIGHT_AT_STOP
 
 Samples = dict[str, list[tuple[dict[str, str], float]]]
 UNSENT_AT_STOP = "unsent_at_stop"
@@ -69,7 +69,7 @@ class ClusterView:
 
     COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
                 "dvc_trajectory_batches_received_total", "dvc_trajectory_batches_rejected_total",
-                "dvc_trajectory_batches_in_flight_at_stop_total", "dvc_messages_rejected_total",
+                TRAJECTORIES_IN_FLIGHT_AT_STOP.name, "dvc_messages_rejected_total",
                 "dvc_trajectory_batches_dropped_total", "dvc_replay_batches_dropped_total",
                 "dvc_replay_batches_served_total", "dvc_learner_updates_total", "dvc_learner_transitions_total")
     LABELLED_COUNTERS = {UNSENT_AT_STOP: ("dvc_trajectory_batches_dropped_total", {"reason": "stopped"})}
@@ -118,7 +118,7 @@ class ClusterView:
         sent = self.count("dvc_trajectory_batches_sent_total")
         received = self.count("dvc_trajectory_batches_received_total")
         rejected = self.count("dvc_trajectory_batches_rejected_total")
-        in_flight = self.count("dvc_trajectory_batches_in_flight_at_stop_total")
+        in_flight = self.count(TRAJECTORIES_IN_FLIGHT_AT_STOP.name)
         return {"trajectory_batches_sent": sent, "trajectory_batches_received": received,
                 "trajectory_batches_rejected": rejected, "batches_in_flight_at_stop": in_flight,
                 "batches_unsent_at_stop": self.count(UNSENT_AT_STOP),

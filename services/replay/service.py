@@ -63,7 +63,6 @@ log = logging.getLogger(__name__)
 DRAIN_PER_POLL = 16
 MAX_FLOODERS = 4096
 """Connections remembered as having flooded (the least recent forgotten), so reconnecting cannot grow it."""
-IN_FLIGHT_AT_STOP = "dvc_trajectory_batches_in_flight_at_stop_total"
 
 
 @dataclass
@@ -139,13 +138,8 @@ class ReplayService:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_rejected_trajectories = metrics.create(catalogue.TRAJECTORIES_REJECTED)
-        self.m_intake = metrics.counter(
-            "dvc_replay_intake_batches_total", "Valid trajectory batches by actor and outcome: accepted into the "
-            "RER, set_aside (the actor was over its share), refused (over its share with one set aside).",
-            ("actor", "outcome"))
-        self.m_in_flight_at_stop = metrics.counter(
-            IN_FLIGHT_AT_STOP, "Trajectory batches that reached the replay after its stop began: checked and "
-            "counted, not stored (in flight at the stop, not lost).")
+        self.m_intake = metrics.create(catalogue.REPLAY_INTAKE)
+        self.m_in_flight_at_stop = metrics.create(catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP)
         self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
         self.m_repeats = metrics.counter("dvc_replay_batches_repeated_total",
                                          "Uses sent as a batch_repeat: the id only, the learner held the batch.")
