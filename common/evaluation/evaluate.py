@@ -9,7 +9,7 @@ evaluations (``dvc-train``, ``dvc-cluster up``) call :func:`evaluate`.
 A policy that also implements :class:`BatchPolicy` (the learned ones) plays up to ``BATCH_EPISODES``
 episodes side by side in one :class:`~disastervc.common.sim.batched.BatchedDisasterSim`, one forward
 pass per slot for all of them, each episode drawing its actions from its own generator seeded
-``seed + i``: the same episodes, numbers and seeds as one at a time (tests/test_evaluation.py checks it),
+``seed + i``: the same episodes, numbers and seeds as one at a time (tests/test_learned_eval.py checks it),
 several times faster.
 """
 

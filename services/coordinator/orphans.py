@@ -133,7 +133,8 @@ def check_coordinator_kill(up_args: list[str], run_dir: Path, warmup_s: float) -
                 raise RuntimeError(f"dvc-cluster up did not train within {START_TIMEOUT_S:g} s; see {run_dir / 'logs'}")
             services = _services(run_dir)
             updates = _learner_updates(services)
-            if services and (updates > 0 or time.monotonic() - started >= max(warmup_s, 1.0) and updates >= 0):
+            warmed_up = updates >= 0 and time.monotonic() - started >= max(warmup_s, 1.0)  # the learner answers
+            if services and (updates > 0 or warmed_up):
                 break
             time.sleep(0.5)
         pids = {name: int(entry["pid"]) for name, entry in services.items()}
