@@ -46,7 +46,7 @@ def load_settings(config_file: Path | None, train_flags: dict[str, Any], cluster
     one, such as missing CURVE keys, a ClickException (1)."""
     try:
         document = load_config_file(config_file) if config_file else {}
-        train = resolve_train_config(config_file, train_flags, algo_flags or {}, sim_flags or {})
+        train = resolve_train_config(config_file, train_flags, algo_flags or {}, sim_flags or {}, document)
     except (ConfigError, ValueError, TypeError) as exc:
         raise click.UsageError(str(exc)) from None
     run_dir = Path(train.run_dir)

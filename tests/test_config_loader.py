@@ -147,7 +147,7 @@ def test_missing_required_fields_are_named() -> None:
 
 @pytest.mark.parametrize(("learner", "expected"), [
     ({"batch_size": "32"}, "learner.batch_size: expected int, got str '32'"),
-    ({"batch_size": 3.0}, "learner.batch_size: expected int, got float"),
+    ({"batch_size": 3.5}, "learner.batch_size: expected int, got float"),
     ({"batch_size": True}, "learner.batch_size: expected int, got a boolean"),
     ({"batch_size": 1, "use_pixel_control": 1}, "learner.use_pixel_control: expected true or false"),
     ({"batch_size": 1, "optim": {"lr": True}}, "learner.optim.lr: expected float, got a boolean"),
@@ -207,3 +207,9 @@ def test_a_deeply_nested_config_is_a_config_error(tmp_path: Path, name: str, tex
     path.write_text(text)
     with pytest.raises(ConfigError, match="nested too deeply to be a config"):
         load_config_file(path)
+
+
+def test_an_integral_float_fills_an_int_field() -> None:
+    """JSON has one number type: 3.0 in a JSON file is the integer 3, in every dataclass alike."""
+    config = build_dataclass(RunConfig, {"learner": {"batch_size": 3.0}})
+    assert config.learner.batch_size == 3 and isinstance(config.learner.batch_size, int)

@@ -16,6 +16,7 @@ from disastervc.common.sim.batched import BatchedDisasterSim
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.sockets import bound_endpoint
 from disastervc.services.coordinator.cluster import free_port
 from disastervc.services.learner.service import LearnerService
@@ -41,7 +42,7 @@ def test_only_a_batchs_first_use_feeds_the_return_normaliser(tmp_path, sockets):
     cluster = ClusterConfig(batches=bound_endpoint(router), weights=f"tcp://127.0.0.1:{free_port()}",
                             trajectories=f"tcp://127.0.0.1:{free_port()}")
     metrics = MetricsRegistry("learner", process_metrics=False)
-    service = LearnerService(train, cluster, metrics)
+    service = LearnerService(ResolvedRun.resolve(train), cluster, metrics)
     serve_a_learner(service, router, answers, metrics, updates=len(answers))
     assert metrics.registry.get_sample_value("dvc_learner_updates_total") == len(answers)
     assert service.learner.return_scale.batches == 2  # the first use of batch 7, and batch 9

@@ -26,6 +26,7 @@ from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.bounds import TrajectoryBounds, bounds_for_run, max_abs_reward
 from disastervc.common.wire.protocol import ProtocolError
 from disastervc.common.wire.sockets import bound_endpoint
@@ -40,7 +41,7 @@ SMALL = {"conv_channels": (8, 16), "fc_width": 32, "pc_channels": 8}
 def run():
     """The tiny scene's bounds, a learner and one honest batch rolled out by an actor's policy."""
     train = TrainConfig(scene="tiny", algo_overrides=SMALL)
-    bounds = bounds_for_run(train, ClusterConfig())
+    bounds = bounds_for_run(ResolvedRun.resolve(train), ClusterConfig())
     algo = make_algo_config(train.algo, **train.algo_overrides)
     envs = BatchedDisasterSim(load_scene("tiny"), n_envs=bounds.max_sequences)
     policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, algo)
@@ -56,18 +57,19 @@ def poisoned(batch: TrajectoryBatch, **arrays: np.ndarray) -> TrajectoryBatch:
 
 def test_bounds_follow_the_scene_and_the_algorithm():
     scene = load_scene("tiny")
-    bounds = bounds_for_run(TrainConfig(scene="tiny"), ClusterConfig())
+    bounds = bounds_for_run(ResolvedRun.resolve(TrainConfig(scene="tiny")), ClusterConfig())
     assert bounds.unroll_length == make_algo_config("drl-disastervc").unroll_length
     assert bounds.max_sequences == make_algo_config("drl-disastervc").sequences_per_batch
     assert bounds.obs_channel_max == observation.channel_high(scene)
     assert bounds.actors == TrainConfig().actors
-    wider = bounds_for_run(TrainConfig(scene="tiny", envs_per_actor=3, actors=5),
+    wider = bounds_for_run(ResolvedRun.resolve(TrainConfig(scene="tiny", envs_per_actor=3, actors=5)),
                            ClusterConfig(max_trajectory_sequences=32))
     assert (wider.max_sequences, wider.actors) == (32, 5)
     # a penalty widens |r| by two events per UV; more data in the scene widens it too
     params = scene.sim_params()
     assert max_abs_reward(scene, params.replace(penalty=1.0)) == max_abs_reward(scene, params) + 2 * scene.n_uvs
-    shaped = bounds_for_run(TrainConfig(scene="tiny", algo_overrides={"shaping_weight": 0.5}), ClusterConfig())
+    shaped = bounds_for_run(ResolvedRun.resolve(TrainConfig(scene="tiny", algo_overrides={"shaping_weight": 0.5})),
+                            ClusterConfig())
     assert shaped.max_abs_reward == pytest.approx(bounds.max_abs_reward + 1.99 * 0.5 * float(np.linalg.norm(
         scene.workzone_m)) / params.l_max_m)
 
@@ -75,7 +77,8 @@ def test_bounds_follow_the_scene_and_the_algorithm():
 def test_honest_episodes_stay_within_the_bounds():
     """A whole episode of random moves in every env: observations and rewards within the bounds."""
     scene = load_scene("tiny")
-    bounds = bounds_for_run(TrainConfig(scene="tiny", sim_params={"penalty": 1.0}), ClusterConfig())
+    penalised = ResolvedRun.resolve(TrainConfig(scene="tiny", sim_params={"penalty": 1.0}))
+    bounds = bounds_for_run(penalised, ClusterConfig())
     envs = BatchedDisasterSim(scene, n_envs=4, penalty=1.0)
     highest, rewards = envs.reset(seed=3).max(axis=(0, 2, 3, 4)), []
     rng = np.random.default_rng(3)
@@ -94,7 +97,7 @@ def test_an_honest_batch_passes(run):
 
 def test_an_honest_batch_with_the_actors_shaping_passes():
     train = TrainConfig(scene="tiny", algo_overrides={**SMALL, "shaping_weight": 5.0})
-    bounds = bounds_for_run(train, ClusterConfig())
+    bounds = bounds_for_run(ResolvedRun.resolve(train), ClusterConfig())
     algo = make_algo_config(train.algo, **train.algo_overrides)
     envs = BatchedDisasterSim(load_scene("tiny"), n_envs=bounds.max_sequences)
     policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, algo)
@@ -179,7 +182,7 @@ def test_a_running_learner_rejects_poisoned_batches_and_its_updates_stay_finite(
                             trajectories=f"tcp://127.0.0.1:{free_port()}", learner_held_batches=0)
     train = TrainConfig(scene="tiny", algo_overrides=SMALL, run_dir=str(tmp_path))
     metrics = MetricsRegistry("learner", process_metrics=False)
-    service = LearnerService(train, cluster, metrics)
+    service = LearnerService(ResolvedRun.resolve(train), cluster, metrics)
     poisons = [{"obs": np.full_like(honest.obs, 1e30)}, {"rewards": np.full_like(honest.rewards, 1e20)},
                {"behaviour_logp": np.full_like(honest.behaviour_logp, -1e30)},
                {"weight_version": np.full_like(honest.weight_version, -2**62)}]

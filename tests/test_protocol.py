@@ -37,11 +37,11 @@ KEY = b"0123456789abcdef-shared-key"
 OBS_SHAPE = (2, 5, 15, 15)
 
 
-def trajectory_arrays(T: int = 4, B: int = 3, n_action_dims: int = 6) -> dict[str, np.ndarray]:
+def trajectory_arrays(T: int = 4, B: int = 3, n_action_components: int = 6) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(0)
     return {
         "obs": rng.random((T + 1, B, *OBS_SHAPE), dtype=np.float32),
-        "actions": rng.integers(0, 5, size=(T, B, n_action_dims), dtype=np.int64),
+        "actions": rng.integers(0, 5, size=(T, B, n_action_components), dtype=np.int64),
         "rewards": rng.standard_normal((T, B)).astype(np.float32),
         "behaviour_logp": -rng.random((T, B), dtype=np.float32),
         "dones": rng.random((T, B)) < 0.2,

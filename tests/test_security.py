@@ -28,6 +28,7 @@ from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.config.loader import ConfigError
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.config import TrainConfig
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.protocol import ProtocolError, Signer, decode, encode
 from disastervc.common.wire.schemas import batch_schema, weights_schema
 from disastervc.common.wire.security import (
@@ -500,7 +501,7 @@ def test_an_actor_with_a_signing_key_loads_only_weights_that_verify(tmp_path: Pa
     cluster = loopback_cluster(weights_key_file=str(key_file))
     pub = sockets.make(zmq.PUB, SocketConfig(send_hwm=100), bind=cluster.weights)
     metrics = MetricsRegistry("actor", process_metrics=False)
-    actor = ActorService(0, TrainConfig(scene="tiny"), cluster, metrics, n_envs=1)
+    actor = ActorService(0, ResolvedRun.resolve(TrainConfig(scene="tiny")), cluster, metrics, n_envs=1)
     good = {name: tensor.numpy().copy() for name, tensor in actor.policy.model.state_dict().items()}
     forger = Signer(os.urandom(32))
     try:
@@ -528,7 +529,7 @@ def test_an_actor_with_a_signing_key_loads_only_weights_that_verify(tmp_path: Pa
 def test_a_learner_with_a_signing_key_signs_every_weights_message(tmp_path: Path, sockets: Sockets) -> None:
     key_file = write_signing_key(tmp_path / "weights.key")
     cluster = loopback_cluster(weights_key_file=str(key_file))
-    learner = LearnerService(TrainConfig(scene="tiny", run_dir=str(tmp_path / "run")), cluster,
+    learner = LearnerService(ResolvedRun.resolve(TrainConfig(scene="tiny", run_dir=str(tmp_path / "run"))), cluster,
                              MetricsRegistry("learner", process_metrics=False))
     sub = sockets.make(zmq.SUB, connect=cluster.weights)
     try:

@@ -13,6 +13,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from disastervc.common.config.loader import build_dataclass
+
 ALGO_NAMES = ("drl-disastervc", "impala", "impact", "ca2c")
 SURROGATES = ("gae-vtrace-clip", "vtrace", "nstep")
 ARCHITECTURES = ("ego", "paper")
@@ -239,14 +241,9 @@ class AlgoConfig:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> AlgoConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ValueError listing the valid ones."""
-        valid = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - valid)
-        if unknown:
-            raise ValueError(f"unknown AlgoConfig fields {unknown}; valid: {sorted(valid)}")
-        fixed: dict[str, Any] = {k: tuple(v) if k in ("conv_channels", "attention_grid", "ego_channels") else v
-                                 for k, v in values.items()}
-        return cls(**fixed)
+        """Inverse of :meth:`to_dict` (a checkpoint's record): unknown keys and values of the wrong type
+        raise ConfigError (a ValueError) naming them and listing the valid ones."""
+        return build_dataclass(cls, values, where="algo")
 
 
 _PRESETS: dict[str, dict[str, Any]] = {
@@ -273,4 +270,4 @@ def make_algo_config(name: str, **overrides: Any) -> AlgoConfig:
     unknown = sorted(set(overrides) - valid)
     if unknown:
         raise ValueError(f"unknown AlgoConfig overrides {unknown}; valid: {sorted(valid)}")
-    return AlgoConfig(name=name, **{**_PRESETS[name], **overrides})
+    return build_dataclass(AlgoConfig, {"name": name, **_PRESETS[name], **overrides}, where="algo")

@@ -1,7 +1,8 @@
 """Config files (TOML, JSON, YAML) into the typed, validated dataclasses of each component.
 
 ``load_config_file`` parses a file into a dict; ``merge_overrides`` lays CLI flags over it;
-``build_dataclass`` fills a (possibly nested) dataclass, so the dataclass's ``__post_init__``
+``build_dataclass`` fills a (possibly nested) dataclass (every component's settings: TrainConfig,
+AlgoConfig, SimParams, ClusterConfig), so the dataclass's ``__post_init__``
 stays the one place a value is validated. Every error is a :class:`ConfigError` whose message
 names the file and line, or the dotted key path (``learner.lr``), and says what would be valid.
 """
@@ -225,6 +226,8 @@ def _coerce_to_type(value: Any, hint: type, where: str) -> Any:
         raise ConfigError(f"{where}: {value!r} is not one of {', '.join(repr(m.value) for m in hint)}")
     if hint is float and isinstance(value, int) and not isinstance(value, bool):
         return float(value)
+    if hint is int and isinstance(value, float) and value.is_integer():  # JSON has one number type
+        return int(value)
     if issubclass(hint, Path) and isinstance(value, str):
         return Path(value)
     if hint is bool and not isinstance(value, bool):

@@ -24,6 +24,7 @@ from gymnasium import spaces
 from disastervc.common.sim.core import EpisodeMetrics, SimCore
 from disastervc.common.sim.env import DEFAULT_SCENE, action_space_for, observation_space_for
 from disastervc.common.sim.scene import Scene, load_scene
+from disastervc.common.sim.spec import EnvSpec
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,8 @@ class BatchedDisasterSim:
         self.n_envs = int(n_envs)
         self.copy = copy
         self._core = SimCore(self.scene, self.params, n_envs=self.n_envs)
+        self.env_spec = EnvSpec.of(self.scene, self.params)
+        """Shapes of one env (observation, UVs, action sizes), as every other component of a run reads them."""
         self.observation_space: spaces.Box = observation_space_for(self._core)
         self.action_space: spaces.MultiDiscrete = action_space_for(self._core)
         self._obs = np.zeros((self.n_envs, *self.obs_shape), dtype=np.float32)

@@ -12,6 +12,8 @@ import math
 from dataclasses import dataclass, fields
 from typing import Any
 
+from disastervc.common.config.loader import build_dataclass
+
 SPEED_OF_LIGHT_MPS = 299_792_458.0
 MAX_MOVES = 20_000
 """Largest move table (n_polar x n_azimuth x n_distance) a scene may ask for."""
@@ -141,25 +143,10 @@ class SimParams:
     def replace(self, **overrides: Any) -> SimParams:
         """A copy with ``overrides`` applied; an unknown name is an error that lists the known ones."""
         check_param_names(overrides, where="params")
-        return dataclasses.replace(self, **_coerce(overrides))
+        return build_dataclass(SimParams, {**self.to_dict(), **overrides}, where="params")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-_INT_FIELDS = {"T", "n_serviced", "n_polar", "n_azimuth", "n_distance"}
-
-
-def _coerce(values: dict[str, Any]) -> dict[str, Any]:
-    """JSON has one number type: accept 400.0 for an integer field, and ints for float fields."""
-    out: dict[str, Any] = {}
-    for name, value in values.items():
-        if name in _INT_FIELDS and isinstance(value, float) and value.is_integer():
-            value = int(value)
-        elif name not in _INT_FIELDS and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        out[name] = value
-    return out
 
 
 def los_range_at_snr0_m(params: SimParams) -> float:

@@ -35,7 +35,7 @@ class RolloutWorker:
         self.generator = torch.Generator().manual_seed(seed)
         self._obs = envs.reset(seed=seed).copy()
         self.env_steps = 0
-        n, shape, components = envs.n_envs, envs.obs_shape, envs.n_uvs * 3
+        n, shape, components = envs.n_envs, envs.obs_shape, envs.env_spec.n_action_components
         self._obs_buffer_shape = (unroll_length + 1, n, *shape)
         self._actions = np.zeros((unroll_length, n, components), dtype=np.int64)
         self._rewards = np.zeros((unroll_length, n), dtype=np.float32)

@@ -14,18 +14,17 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from disastervc.common.algos.config import AlgoConfig, make_algo_config
+from disastervc.common.algos.config import AlgoConfig
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.algos.rer import RepetitiveReplay
-from disastervc.common.sim.batched import BatchedDisasterSim
-from disastervc.common.sim.scene import load_scene
 from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.learned_policies import evaluate_actor_policy
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
 from disastervc.common.training.summary import evaluation_record
 
@@ -83,18 +82,16 @@ class SerialTrainer:
     def __init__(self, config: TrainConfig, show_progress: bool = True) -> None:
         self.config = config
         self.run_dir = Path(config.run_dir)
-        self.scene = load_scene(config.scene)
-        self.algo = make_algo_config(config.algo, **config.algo_overrides)
+        self.spec = ResolvedRun.resolve(config)
+        self.scene, self.algo, env = self.spec.scene, self.spec.algo, self.spec.env
         torch.manual_seed(config.seed)
         np.random.seed(config.seed % (2**32))
-        envs_per_actor = config.envs_per_actor or self.algo.sequences_per_batch
         self.workers = []
         for index in range(config.actors):
-            envs = BatchedDisasterSim(self.scene, n_envs=envs_per_actor, **config.sim_params)
-            policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, self.algo, device="cpu")
-            self.workers.append(RolloutWorker(envs, policy, self.algo.unroll_length, seed=config.seed * 1000 + index))
-        first = self.workers[0].envs
-        self.learner = Learner(self.algo, first.obs_shape, first.n_uvs, first.action_dims, device=config.device)
+            policy = ActorPolicy(env.obs_shape, env.n_uvs, env.action_dims, self.algo, device="cpu")
+            self.workers.append(RolloutWorker(self.spec.make_envs(self.spec.envs_per_actor), policy,
+                                              self.algo.unroll_length, seed=config.seed * 1000 + index))
+        self.learner = Learner(self.algo, env.obs_shape, env.n_uvs, env.action_dims, device=config.device)
         self.replay = replay_for(self.algo)
         self.tracker = EpisodeTracker()
         self.env_steps = 0
@@ -128,9 +125,7 @@ class SerialTrainer:
         """Train to the budget or until ``stop`` is set; either way checkpoint, evaluate (a
         KeyboardInterrupt during the evaluation skips it) and write summary.json."""
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.json").write_text(json.dumps(
-            {"train": self.config.to_dict(), "algo": self.algo.to_dict(),
-             "sim": self.scene.sim_params(**self.config.sim_params).resolved_dict()}, indent=1) + "\n")
+        (self.run_dir / "config.json").write_text(json.dumps(self.spec.config_record(), indent=1) + "\n")
         started = time.perf_counter()
         with ScalarWriter(self.run_dir / "tb") as scalars, Progress(
                 self.config.total_env_steps, initial=self.env_steps, enabled=self.show_progress) as progress:

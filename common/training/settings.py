@@ -47,9 +47,12 @@ def parse_assignments(pairs: tuple[str, ...] | list[str], flag: str) -> dict[str
 
 
 def resolve_train_config(config_file: Path | None, train_flags: dict[str, Any],
-                         algo_flags: dict[str, Any], sim_flags: dict[str, Any]) -> TrainConfig:
-    """File values, then flags (None means unset), validated into a TrainConfig."""
-    document: dict[str, Any] = load_config_file(config_file) if config_file else {}
+                         algo_flags: dict[str, Any], sim_flags: dict[str, Any],
+                         document: dict[str, Any] | None = None) -> TrainConfig:
+    """File values, then flags (None means unset), validated into a TrainConfig. ``document``: the
+    file's contents if the caller already parsed it (a file is parsed once)."""
+    if document is None:
+        document = load_config_file(config_file) if config_file else {}
     where = str(config_file) if config_file else "flags"
     unknown = sorted(set(document) - set(SECTIONS) - {"cluster"})
     if unknown:

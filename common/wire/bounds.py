@@ -34,13 +34,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from disastervc.common.algos.batch import TrajectoryBatch
-from disastervc.common.algos.config import AlgoConfig, make_algo_config
+from disastervc.common.algos.config import AlgoConfig
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.sim import observation
 from disastervc.common.sim.params import SimParams
 from disastervc.common.sim.physics import move_table
-from disastervc.common.sim.scene import Scene, load_scene
-from disastervc.common.training.config import TrainConfig
+from disastervc.common.sim.scene import Scene
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.protocol import ProtocolError
 from disastervc.common.wire.schemas import DecodeLimits
 from disastervc.common.wire.sockets import SocketConfig
@@ -162,13 +162,11 @@ class TrajectoryBounds:
                                              "in this scene")
 
 
-def bounds_for_run(train: TrainConfig, cluster: ClusterConfig, scene: Scene | None = None) -> TrajectoryBounds:
-    """The bounds of the run ``train`` on ``cluster`` (``scene``: the run's, if already loaded)."""
-    scene = scene or load_scene(train.scene)
-    algo = make_algo_config(train.algo, **train.algo_overrides)
-    max_sequences = cluster.max_trajectory_sequences or train.envs_per_actor or algo.sequences_per_batch
-    return TrajectoryBounds.for_run(scene, scene.sim_params(**train.sim_params), algo, max_sequences,
-                                    max(cluster.actor_count(train.actors), 1))
+def bounds_for_run(run: ResolvedRun, cluster: ClusterConfig) -> TrajectoryBounds:
+    """The bounds of the run ``run`` on ``cluster``."""
+    max_sequences = cluster.max_trajectory_sequences or run.envs_per_actor
+    return TrajectoryBounds.for_run(run.scene, run.params, run.algo, max_sequences,
+                                    max(cluster.actor_count(run.train.actors), 1))
 
 
 def with_frame_cap(sockets: SocketConfig, frame_bytes: int | None) -> SocketConfig:

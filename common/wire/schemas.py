@@ -133,11 +133,11 @@ class MessageSchema:
 
 
 def _trajectory_arrays(obs_shape: tuple[int, int, int, int] | None,
-                       n_action_dims: int | None) -> dict[str, ArraySpec]:
+                       n_action_components: int | None) -> dict[str, ArraySpec]:
     obs_tail: tuple[Dim, ...] = tuple(obs_shape) if obs_shape is not None else ("C", "Z", "X", "Y")
     return {
         "obs": ArraySpec(("float32",), ("T+1", "B", *obs_tail)),
-        "actions": ArraySpec(("int64",), ("T", "B", n_action_dims if n_action_dims is not None else "A")),
+        "actions": ArraySpec(("int64",), ("T", "B", n_action_components if n_action_components is not None else "A")),
         "rewards": ArraySpec(("float32",), ("T", "B")),
         "behaviour_logp": ArraySpec(("float32",), ("T", "B")),
         "dones": ArraySpec(("bool",), ("T", "B")),
@@ -145,24 +145,24 @@ def _trajectory_arrays(obs_shape: tuple[int, int, int, int] | None,
     }
 
 
-def trajectory_schema(obs_shape: tuple[int, int, int, int] | None = None, n_action_dims: int | None = None,
+def trajectory_schema(obs_shape: tuple[int, int, int, int] | None = None, n_action_components: int | None = None,
                       limits: DecodeLimits | None = None) -> MessageSchema:
     """An actor's TrajectoryBatch: T steps of B sequences (T+1 observations, to bootstrap).
 
     obs float32 (T+1, B, 2, Z, X, Y); actions int64 (T, B, A); rewards, behaviour_logp float32
     (T, B); dones bool (T, B); weight_version int64 (B,). ``obs_shape`` = (2, Z, X, Y) and
-    ``n_action_dims`` = A (3 per UV) pin those dimensions. Meta: ``actor_id`` int and
+    ``n_action_components`` = A (3 per UV) pin those dimensions. Meta: ``actor_id`` int and
     ``episodes``, a list with one map of metrics (zeta, sigma, kappa, xi, ...) per finished episode.
     """
-    return MessageSchema(kind=Kind.TRAJECTORY, arrays=_trajectory_arrays(obs_shape, n_action_dims),
+    return MessageSchema(kind=Kind.TRAJECTORY, arrays=_trajectory_arrays(obs_shape, n_action_components),
                          meta_fields={"actor_id": (int,), "episodes": (list,)},
                          limits=limits or DecodeLimits())
 
 
-def batch_schema(obs_shape: tuple[int, int, int, int] | None = None, n_action_dims: int | None = None,
+def batch_schema(obs_shape: tuple[int, int, int, int] | None = None, n_action_components: int | None = None,
                  limits: DecodeLimits | None = None) -> MessageSchema:
     """Replay -> learner: the trajectory arrays plus optional ``uses`` int64 (B,), times replayed."""
-    arrays = _trajectory_arrays(obs_shape, n_action_dims)
+    arrays = _trajectory_arrays(obs_shape, n_action_components)
     arrays["uses"] = ArraySpec(("int64",), ("B",), required=False)
     return MessageSchema(kind=Kind.BATCH, arrays=arrays, limits=limits or DecodeLimits())
 
@@ -200,8 +200,8 @@ def stats_schema() -> MessageSchema:
 
 
 def default_schemas(obs_shape: tuple[int, int, int, int] | None = None,
-                    n_action_dims: int | None = None) -> dict[str, MessageSchema]:
+                    n_action_components: int | None = None) -> dict[str, MessageSchema]:
     """kind -> schema for every kind, for a socket that may carry several."""
-    schemas = [trajectory_schema(obs_shape, n_action_dims), batch_schema(obs_shape, n_action_dims),
+    schemas = [trajectory_schema(obs_shape, n_action_components), batch_schema(obs_shape, n_action_components),
                batch_repeat_schema(), weights_schema(), batch_request_schema(), heartbeat_schema(), stats_schema()]
     return {schema.kind: schema for schema in schemas}

@@ -9,6 +9,7 @@ from typing import Any
 import click
 
 from disastervc.common.sim.scene import SceneError
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.sockets import terminate_context
 from disastervc.services.actor.service import ActorService, NoWeightsError
 from disastervc.services.options import service_options, split_flags
@@ -28,7 +29,7 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     settings = load_settings(config_file, train_flags, cluster_flags)
     log, metrics = start_process(f"actor{actor_id}", log_file, metrics_port, settings.cluster.metrics_host)
     try:
-        service = ActorService(actor_id, settings.train, settings.cluster, metrics, n_envs=n_envs)
+        service = ActorService(actor_id, ResolvedRun.resolve(settings.train), settings.cluster, metrics, n_envs=n_envs)
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     try:

@@ -18,17 +18,15 @@ import numpy as np
 import torch
 import zmq
 
-from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
-from disastervc.common.sim.batched import BatchedDisasterSim, FinishedEpisode
+from disastervc.common.sim.batched import FinishedEpisode
 from disastervc.common.sim.core import EPISODE_METRIC_NAMES
-from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
-from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
 from disastervc.common.wire.schemas import DecodeLimits, weights_schema
 from disastervc.common.wire.security import load_service_keys, load_weights_signer
@@ -45,16 +43,15 @@ class NoWeightsError(RuntimeError):
 class ActorService:
     """Owns the actor's sockets around a RolloutWorker."""
 
-    def __init__(self, actor_id: int, train: TrainConfig, cluster: ClusterConfig, metrics: MetricsRegistry,
+    def __init__(self, actor_id: int, run: ResolvedRun, cluster: ClusterConfig, metrics: MetricsRegistry,
                  n_envs: int | None = None) -> None:
         self.actor_id = actor_id
-        self.train = train
+        self.train = train = run.train
         self.cluster = cluster
-        self.algo = make_algo_config(train.algo, **train.algo_overrides)
+        self.algo, env = run.algo, run.env
         torch.set_num_threads(cluster.actor_threads)
-        n_envs = n_envs or train.envs_per_actor or self.algo.sequences_per_batch
-        envs = BatchedDisasterSim(load_scene(train.scene), n_envs=n_envs, **train.sim_params)
-        self.policy = ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, self.algo, device="cpu")
+        envs = run.make_envs(n_envs or run.envs_per_actor)
+        self.policy = ActorPolicy(env.obs_shape, env.n_uvs, env.action_dims, self.algo, device="cpu")
         self.worker = RolloutWorker(envs, self.policy, self.algo.unroll_length, seed=train.seed * 1000 + actor_id)
         self.context: zmq.Context = zmq.Context.instance()
         self.keys = load_service_keys(cluster, client="actor")  # None: no CURVE (every endpoint on loopback)

@@ -80,7 +80,7 @@ def prepare_run(config_file: Path | None, metrics_port: int, fixed_endpoints: bo
         raise click.UsageError(str(exc)) from None
     settings = load_settings(config_file, flags, {}, algo_flags, sim_flags)
     try:
-        load_scene(settings.train.scene)
+        scene = load_scene(settings.train.scene)
     except SceneError as exc:
         raise click.ClickException(str(exc)) from None
     try:
@@ -89,7 +89,7 @@ def prepare_run(config_file: Path | None, metrics_port: int, fixed_endpoints: bo
         raise click.UsageError(str(exc)) from None
     setup_logging("coordinator", Path(settings.train.run_dir) / "logs" / "coordinator.log")
     cluster = settings.cluster if fixed_endpoints else loopback_endpoints(settings.cluster)
-    return ClusterRun(settings.train, cluster, metrics_port=metrics_port, show_progress=not quiet)
+    return ClusterRun(settings.train, cluster, metrics_port=metrics_port, show_progress=not quiet, scene=scene)
 
 
 def stopping_signal(run: ClusterRun) -> StopSignal:

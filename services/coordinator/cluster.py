@@ -22,13 +22,14 @@ from typing import Any, TextIO
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.cluster.hosts import hosts_summary
-from disastervc.common.sim.scene import load_scene
+from disastervc.common.sim.scene import Scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.metrics import MetricsRegistry, write_file_sd
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.learned_policies import evaluate_actor_policy
 from disastervc.common.training.progress import Progress
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.summary import evaluation_record
 from disastervc.common.wire.security import write_signing_key
 from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
@@ -93,11 +94,12 @@ def loopback_endpoints(cluster: ClusterConfig) -> ClusterConfig:
                    batches=f"tcp://127.0.0.1:{free_port()}", weights=f"tcp://127.0.0.1:{free_port()}")
 
 
-def loadable_config(train: TrainConfig, cluster: ClusterConfig) -> dict[str, Any]:
+def loadable_config(run: ResolvedRun, cluster: ClusterConfig) -> dict[str, Any]:
     """The resolved settings in the config-file layout every service's --config reads."""
+    train = run.train
     values = train.to_dict()
     # the serviced-set radius in force is written as a number (a run's settings show it resolved)
-    radius_m = load_scene(train.scene).sim_params(**train.sim_params).resolved_service_radius_m
+    radius_m = run.params.resolved_service_radius_m
     return {"train": {k: v for k, v in values.items() if k not in ("algo_overrides", "sim_params")},
             "algo": train.algo_overrides, "sim": {**train.sim_params, "service_radius_m": radius_m},
             "cluster": cluster.to_dict()}
@@ -127,7 +129,8 @@ class ClusterRun:
     """Coordinator of replay + learner + N actors (or, for ca2c, a synchronous learner alone)."""
 
     def __init__(self, train: TrainConfig, cluster: ClusterConfig, metrics_port: int | None = None,
-                 show_progress: bool = True) -> None:
+                 show_progress: bool = True, scene: Scene | None = None) -> None:
+        """``scene``: ``train.scene`` if the caller already loaded it (it is loaded once per process)."""
         self.train = train
         self.cluster = cluster
         self.run_dir = Path(train.run_dir).resolve()
@@ -151,6 +154,7 @@ class ClusterRun:
             if actors != train.actors:
                 log.info("the hosts run %d actors (train.actors = %d is not used)", actors, train.actors)
             self.train = replace(self.train, actors=max(actors, 1))
+        self.run_spec = ResolvedRun.resolve(self.train, scene)
 
     def plan(self) -> list[ProcessSpec]:
         if self.cluster.hosts:
@@ -192,14 +196,14 @@ class ClusterRun:
         interface), which a remote process's ssh command writes on its host."""
         specs: list[ProcessSpec] = []
         for planned in plan_processes(self.cluster, self.run_dir, self.synchronous):
-            text = json.dumps(loadable_config(self.train, planned.cluster), indent=1)
+            text = json.dumps(loadable_config(self.run_spec, planned.cluster), indent=1)
             self.process_configs[planned.config_path] = text
             specs.append(process_spec(planned, text, self.run_dir, grace_s=self.cluster.stop_timeout_s))
         return specs
 
     def write_run_files(self, specs: list[ProcessSpec], coordinator_port: int) -> None:
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        (self.run_dir / "config.json").write_text(json.dumps(loadable_config(self.train, self.cluster), indent=1))
+        (self.run_dir / "config.json").write_text(json.dumps(loadable_config(self.run_spec, self.cluster), indent=1))
         for path, text in self.process_configs.items():
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_text(text + "\n")
@@ -373,9 +377,9 @@ class ClusterRun:
                                   "weight_version": int(counters["weight_version"]), "checkpoint": str(path)}
         if self.train.eval_episodes > 0:
             policy = ActorPolicy.from_learner_state(document["learner"])
-            scene = load_scene(self.train.scene)
-            sampled, greedy = (evaluate_actor_policy(policy, scene, self.train.eval_episodes, self.train.sim_params,
-                                                     seed=self.train.seed, greedy=mode, algo=self.train.algo).means()
+            sampled, greedy = (evaluate_actor_policy(policy, self.run_spec.scene, self.train.eval_episodes,
+                                                     self.train.sim_params, seed=self.train.seed, greedy=mode,
+                                                     algo=self.train.algo).means()
                                for mode in (False, True))
             result.update(sampled)
             result["evaluation"] = evaluation_record(sampled, self.train.eval_episodes)

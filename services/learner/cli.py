@@ -10,6 +10,7 @@ import click
 
 from disastervc.common.sim.scene import SceneError
 from disastervc.common.training.checkpoint import CheckpointError
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.services.learner.service import LearnerService
 from disastervc.services.options import service_options, split_flags
 from disastervc.services.runtime import StopSignal, binding_endpoints, load_settings, start_process, write_final_metrics
@@ -36,7 +37,8 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     log, metrics = start_process("learner", log_file, metrics_port, settings.cluster.metrics_host)
     try:
         with binding_endpoints():
-            service = LearnerService(settings.train, settings.cluster, metrics, synchronous=synchronous)
+            service = LearnerService(ResolvedRun.resolve(settings.train), settings.cluster, metrics,
+                                     synchronous=synchronous)
     except (SceneError, CheckpointError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     service.run(StopSignal(announce="stopping the learner: a last checkpoint, then exit").install())

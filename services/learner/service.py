@@ -26,19 +26,16 @@ import torch
 import zmq
 
 from disastervc.common.algos.batch import TrajectoryBatch
-from disastervc.common.algos.config import make_algo_config
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
-from disastervc.common.sim.batched import BatchedDisasterSim
-from disastervc.common.sim.scene import load_scene
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
-from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.rollout import RolloutWorker
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.scalars import stats_to_dict
 from disastervc.common.wire.bounds import bounds_for_run, with_frame_cap
 from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
@@ -95,16 +92,15 @@ class HeldBatches:
 class LearnerService:
     """Owns the sockets, checkpoints and metrics around one pure Learner."""
 
-    def __init__(self, train: TrainConfig, cluster: ClusterConfig, metrics: MetricsRegistry,
+    def __init__(self, run: ResolvedRun, cluster: ClusterConfig, metrics: MetricsRegistry,
                  synchronous: bool = False) -> None:
-        self.train = train
+        self.run_spec = run
+        self.train = train = run.train
         self.cluster = cluster
         self.run_dir = Path(train.run_dir)
-        self.scene = load_scene(train.scene)
-        self.algo = make_algo_config(train.algo, **train.algo_overrides)
+        self.scene, self.algo, self.env = run.scene, run.algo, run.env
         torch.set_num_threads(cluster.learner_threads or max(1, (os.cpu_count() or 1) - train.actors))
-        probe = BatchedDisasterSim(self.scene, n_envs=1, **train.sim_params)
-        self.obs_shape, self.n_uvs, self.action_dims = probe.obs_shape, probe.n_uvs, probe.action_dims
+        self.obs_shape, self.n_uvs, self.action_dims = self.env.obs_shape, self.env.n_uvs, self.env.action_dims
         self.learner = Learner(self.algo, self.obs_shape, self.n_uvs, self.action_dims, device=train.device)
         self.env_steps = 0
         self.fresh_transitions = 0
@@ -125,9 +121,10 @@ class LearnerService:
         self.seq = 0
         self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
         self.republish = RepublishTimer(cluster.republish_interval_s)
-        self.bounds = bounds_for_run(train, cluster, self.scene)
-        self.schemas = {"batch": batch_schema(self.obs_shape, self.n_uvs * 3,
-                                              self.bounds.decode_limits(self.obs_shape, self.n_uvs * 3)),
+        self.bounds = bounds_for_run(run, cluster)
+        components = self.env.n_action_components
+        self.schemas = {"batch": batch_schema(self.obs_shape, components,
+                                              self.bounds.decode_limits(self.obs_shape, components)),
                         "batch_repeat": batch_repeat_schema()}
         held = cluster.learner_held_batches
         if held is None:
@@ -239,7 +236,7 @@ class LearnerService:
                 arrays = {k: v if k == "obs" else np.array(v) for k, v in message.arrays.items() if k != "uses"}
                 batch = TrajectoryBatch.from_arrays(arrays)
                 self.bounds.check_shape(batch)  # first: what follows costs time per transition
-                batch.validate(self.obs_shape, self.n_uvs * 3, self.action_dims,
+                batch.validate(self.obs_shape, self.env.n_action_components, self.action_dims,
                                check_finite=False)  # decode checked it against the schema
                 self.bounds.check(batch, message.meta.get("actor_id"), self.learner.weight_version)
                 if isinstance(batch_id, int) and not isinstance(batch_id, bool):
@@ -301,7 +298,7 @@ class LearnerService:
                 window_started, window_transitions = time.perf_counter(), 0
 
     def _run_synchronous(self, stop) -> None:  # noqa: ANN001
-        envs = BatchedDisasterSim(self.scene, n_envs=self.algo.sequences_per_batch, **self.train.sim_params)
+        envs = self.run_spec.make_envs(self.algo.sequences_per_batch)
         policy = ActorPolicy(self.obs_shape, self.n_uvs, self.action_dims, self.algo)
         policy.load_weights(*self.latest)
         worker = RolloutWorker(envs, policy, self.algo.unroll_length, seed=self.train.seed)

@@ -8,9 +8,8 @@ from typing import Any
 
 import click
 
-from disastervc.common.algos.config import make_algo_config
-from disastervc.common.sim.batched import BatchedDisasterSim
-from disastervc.common.sim.scene import SceneError, load_scene
+from disastervc.common.sim.scene import SceneError
+from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.wire.bounds import bounds_for_run
 from disastervc.services.options import service_options, split_flags
 from disastervc.services.replay.service import ReplayService
@@ -36,12 +35,10 @@ def main(config_file: Path | None, metrics_port: int | None, log_file: Path | No
     log, metrics = start_process("replay", log_file, metrics_port, settings.cluster.metrics_host)
     try:
         with binding_endpoints():
-            algo = make_algo_config(settings.train.algo, **settings.train.algo_overrides)
-            scene = load_scene(settings.train.scene)
-            probe = BatchedDisasterSim(scene, n_envs=1, **settings.train.sim_params)
-            service = ReplayService(settings.cluster, b_M or algo.b_M, b_K or algo.b_K, probe.obs_shape,
-                                    probe.n_uvs * 3, metrics, action_dims=probe.action_dims,
-                                    bounds=bounds_for_run(settings.train, settings.cluster, scene))
+            run = ResolvedRun.resolve(settings.train)
+            service = ReplayService(settings.cluster, b_M or run.algo.b_M, b_K or run.algo.b_K, run.env.obs_shape,
+                                    run.env.n_action_components, metrics, action_dims=run.env.action_dims,
+                                    bounds=bounds_for_run(run, settings.cluster))
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     drain = DrainRequest().install()  # dvc-cluster up: the run is stopping, take in what the actors flush
