@@ -136,7 +136,7 @@ def hostile_requests(seq: Seq) -> list[tuple[str, list]]:
     return [
         ("meta", request()),
         ("meta", request(batch_size="all")),
-        ("kind", [bytes(f) for f in encode("heartbeat", {}, {}, seq(), "hostile")]),
+        ("kind", [bytes(f) for f in encode("weights", {}, {}, seq(), "hostile")]),
         # each frame under the socket's 64 KiB frame cap (a larger one is dropped by libzmq), the sum over
         ("too_large", [*request(batch_size=1), b"\x00" * 40_000, b"\x00" * 30_000]),
         ("version", repacked(request(batch_size=1), v=0)),

@@ -120,9 +120,9 @@ meta_values = st.recursive(
 def test_round_trip_of_random_arrays_and_meta(arrays: dict[str, np.ndarray], meta: dict[str, Any], seq: int,
                                               sender: str, signed: bool) -> None:
     signer = Signer(KEY) if signed else None
-    frames = encode("stats", arrays, meta, seq, sender, signer=signer)
+    frames = encode("weights", arrays, meta, seq, sender, signer=signer)
     message = decode([bytes(memoryview(f)) for f in frames], signer=signer)
-    assert (message.kind, message.seq, message.sender, message.meta) == ("stats", seq, sender, meta)
+    assert (message.kind, message.seq, message.sender, message.meta) == ("weights", seq, sender, meta)
     assert set(message.arrays) == set(arrays)
     for name, array in arrays.items():
         assert message.arrays[name].dtype == array.dtype and message.arrays[name].shape == array.shape
@@ -165,7 +165,7 @@ def test_random_msgpack_headers_are_rejected_cleanly(header: dict[str, Any], ext
 @given(descriptor=st.dictionaries(st.sampled_from(["name", "dtype", "shape", "nbytes"]), meta_values),
        frame=st.binary(max_size=64))
 def test_random_array_descriptors_are_rejected_cleanly(descriptor: dict[str, Any], frame: bytes) -> None:
-    header = {"v": PROTOCOL_VERSION, "kind": "stats", "seq": 0, "sender": "s", "meta": {},
+    header = {"v": PROTOCOL_VERSION, "kind": "weights", "seq": 0, "sender": "s", "meta": {},
               "arrays": [descriptor]}
     decode_or_reject([msgpack.packb(header), frame])
 
@@ -207,11 +207,11 @@ def test_oversized_messages_and_headers() -> None:
 
 def test_huge_msgpack_containers_are_refused_by_the_unpacker() -> None:
     limits = DecodeLimits(max_container_len=100)
-    big_list = encode("stats", {}, {"xs": list(range(101))}, 0, "s")
-    big_map = encode("stats", {}, {str(i): i for i in range(101)}, 0, "s")
+    big_list = encode("weights", {}, {"xs": list(range(101))}, 0, "s")
+    big_map = encode("weights", {}, {str(i): i for i in range(101)}, 0, "s")
     assert reason_of(big_list, None, limits=limits) == "header"
     assert reason_of(big_map, None, limits=limits) == "header"
-    assert reason_of(encode("stats", {}, {"s": "x" * 200}, 0, "s"), None,
+    assert reason_of(encode("weights", {}, {"s": "x" * 200}, 0, "s"), None,
                      limits=DecodeLimits(max_header_bytes=150)) == "too_large"
 
 
@@ -278,7 +278,7 @@ def test_dtypes_off_the_allow_list() -> None:
     frames[5] = bytes([2]) + frames[5][1:]  # dones: a bool byte that is neither 0 nor 1
     assert reason_of(frames) == "dtype"
     with pytest.raises(ProtocolError, match="dtype"):
-        encode("stats", {"o": np.array([object()])}, {}, 0, "s")
+        encode("weights", {"o": np.array([object()])}, {}, 0, "s")
 
 
 def test_shapes_disagreeing_with_the_schema() -> None:
@@ -306,7 +306,7 @@ def test_non_finite_floats(bad_value: float) -> None:
     assert reason_of(encode("trajectory", arrays, TRAJ_META, 0, "a")) == "nonfinite"
     weights = {"layer.weight": np.array([1.0, bad_value], np.float32)}
     assert reason_of(encode("weights", weights, {"version": 1}, 0, "l"), weights_schema()) == "nonfinite"
-    assert reason_of(encode("stats", weights, {}, 0, "l"), None) == "nonfinite"
+    assert reason_of(encode("weights", weights, {}, 0, "l"), None) == "nonfinite"
 
 
 @pytest.mark.parametrize("dtype", [np.float32, np.float64])
@@ -318,9 +318,9 @@ def test_a_non_finite_float_is_found_wherever_it_sits(bad_value: float, size: in
     for position in sorted({0, size // 2, size - 1}):
         values = rng.standard_normal(size).astype(dtype)
         values[position] = bad_value
-        assert reason_of(encode("stats", {"v": values}, {}, 0, "l"), None) == "nonfinite", position
+        assert reason_of(encode("weights", {"v": values}, {}, 0, "l"), None) == "nonfinite", position
     clean = rng.standard_normal(size).astype(dtype)
-    np.testing.assert_array_equal(decode(encode("stats", {"v": clean}, {}, 0, "l"), None).arrays["v"], clean)
+    np.testing.assert_array_equal(decode(encode("weights", {"v": clean}, {}, 0, "l"), None).arrays["v"], clean)
 
 
 def test_large_finite_floats_whose_sum_overflows_are_accepted() -> None:
@@ -345,10 +345,10 @@ def test_meta_fields_required_by_the_schema() -> None:
 
 
 def test_optional_arrays_and_symbol_free_schemas() -> None:
-    schema = MessageSchema(kind="stats", arrays={"x": ArraySpec(("float64",), (None, 2), required=False)})
-    assert decode(encode("stats", {}, {}, 0, "s"), schema).arrays == {}
-    assert decode(encode("stats", {"x": np.zeros((7, 2))}, {}, 0, "s"), schema).arrays["x"].shape == (7, 2)
-    assert reason_of(encode("stats", {"x": np.zeros((7, 3))}, {}, 0, "s"), schema) == "shape"
+    schema = MessageSchema(kind="weights", arrays={"x": ArraySpec(("float64",), (None, 2), required=False)})
+    assert decode(encode("weights", {}, {}, 0, "s"), schema).arrays == {}
+    assert decode(encode("weights", {"x": np.zeros((7, 2))}, {}, 0, "s"), schema).arrays["x"].shape == (7, 2)
+    assert reason_of(encode("weights", {"x": np.zeros((7, 3))}, {}, 0, "s"), schema) == "shape"
     with pytest.raises(ValueError):
         ArraySpec(("object",))
     with pytest.raises(ValueError):
@@ -378,7 +378,7 @@ def test_numpy_scalars_in_meta_become_plain_numbers_and_objects_are_refused() ->
     assert decoded == {"episodes": [{"zeta": 0.25, "steps": 60}], "actor_id": 2}
     assert type(decoded["actor_id"]) is int
     with pytest.raises(TypeError, match="cannot go on the wire"):
-        encode("stats", {}, {"x": object()}, 0, "s")
+        encode("weights", {}, {"x": object()}, 0, "s")
 
 
 def test_sender_ids_are_unique_per_incarnation() -> None:
@@ -397,7 +397,7 @@ def test_every_reason_label_is_produced_somewhere() -> None:
         reason_of(reheader(valid_frames(), lambda h: h["arrays"][0].update(dtype="<c8"))),
         reason_of(reheader(valid_frames(), lambda h: h["arrays"][0].update(shape=[-1]))),
         reason_of(reheader(valid_frames(), lambda h: h["arrays"][0].update(nbytes=1))),
-        reason_of(encode("stats", {"x": np.array([np.nan])}, {}, 0, "s"), None),
+        reason_of(encode("weights", {"x": np.array([np.nan])}, {}, 0, "s"), None),
         reason_of(encode("trajectory", {**trajectory_arrays(), "z": np.zeros(1)}, TRAJ_META, 0, "a")),
         reason_of(encode("trajectory", {"obs": trajectory_arrays()["obs"]}, TRAJ_META, 0, "a")),
         reason_of(encode("weights", {}, {}, 0, "l"), weights_schema()),
@@ -422,7 +422,7 @@ def test_each_kind_of_a_socket_of_several_is_held_to_its_own_limits():
 
 
 def test_a_boolean_version_and_an_axis_numpy_cannot_hold_are_protocol_errors():
-    header = msgpack.unpackb(bytes(encode("heartbeat", {}, {}, 0, "a")[0]), raw=False)
+    header = msgpack.unpackb(bytes(encode("batch_request", {}, {}, 0, "a")[0]), raw=False)
     assert reason_of([msgpack.packb({**header, "v": True})], None) == "version"
     descriptor = {"name": "x", "dtype": "|u1", "shape": [0, 2**64 - 1], "nbytes": 0}
     frames = [msgpack.packb({**header, "arrays": [descriptor]}), b""]

@@ -14,9 +14,7 @@ from wire_helpers import Sockets
 from disastervc.common.wire.protocol import Signer, decode, encode
 from disastervc.common.wire.schemas import trajectory_schema, weights_schema
 from disastervc.common.wire.sockets import (
-    Backoff,
     Heartbeat,
-    LatestValueCache,
     RepublishTimer,
     SocketConfig,
     bound_endpoint,
@@ -130,7 +128,7 @@ def fill_until_eagain(push: zmq.Socket, frames: list[Any], most: int) -> int:
 def test_high_water_marks_bound_the_queue_inproc(sockets: Sockets) -> None:
     config = SocketConfig(send_hwm=2, recv_hwm=3, send_timeout_ms=100)
     push, pull = push_pull(sockets, "inproc://bounded", config)
-    frames = encode("heartbeat", {}, {}, 0, "p")
+    frames = encode("batch_request", {}, {}, 0, "p")
     queued = fill_until_eagain(push, frames, most=1000)
     assert 1 <= queued <= 2 + 3  # inproc pipes hold sndhwm + rcvhwm messages
     start = time.monotonic()
@@ -147,9 +145,9 @@ def test_high_water_marks_bound_memory_over_tcp(sockets: Sockets) -> None:
     """A receiver that never reads stalls a 1 MB-per-message sender after HWMs plus kernel buffers."""
     config = SocketConfig(send_hwm=2, recv_hwm=2)
     push, pull = push_pull(sockets, "tcp://127.0.0.1:*", config)
-    assert send_message(push, encode("heartbeat", {}, {}, 0, "p"))
+    assert send_message(push, encode("batch_request", {}, {}, 0, "p"))
     assert recv_message(pull, timeout_ms=5000) is not None  # the connection is up
-    frames = encode("stats", {"blob": np.ones(2**18, np.float32)}, {}, 1, "p")
+    frames = encode("weights", {"blob": np.ones(2**18, np.float32)}, {}, 1, "p")
     queued = 0
     deadline = time.monotonic() + 5
     while time.monotonic() < deadline and queued < 500:
@@ -165,11 +163,10 @@ def test_high_water_marks_bound_memory_over_tcp(sockets: Sockets) -> None:
 
 def test_sub_late_joiner_gets_the_republished_weights(sockets: Sockets) -> None:
     pub = sockets.make(zmq.PUB, FAST, bind="tcp://127.0.0.1:*")
-    cache: LatestValueCache[dict[str, np.ndarray]] = LatestValueCache()
     timer = RepublishTimer(interval_s=0.05)
     seq = 0
     state = {"policy.weight": np.full((4, 3), 0.5, np.float32)}
-    cache.put(1, state)
+    latest = (1, state)
     send_message(pub, encode("weights", state, {"version": 1}, seq, "learner"))  # nobody hears this
     timer.mark()
     sub = sockets.make(zmq.SUB, FAST, connect=bound_endpoint(pub))
@@ -177,8 +174,7 @@ def test_sub_late_joiner_gets_the_republished_weights(sockets: Sockets) -> None:
     received = None
     deadline = time.monotonic() + 5
     while received is None and time.monotonic() < deadline:
-        latest = cache.get()
-        if timer.due() and latest is not None:
+        if timer.due():
             seq += 1
             send_message(pub, encode("weights", latest[1], {"version": latest[0]}, seq, "learner"))
             timer.mark()
@@ -195,7 +191,7 @@ def test_linger_zero_closes_without_hanging_on_a_dead_peer() -> None:
     free_port = probe.bind_to_random_port("tcp://127.0.0.1")
     probe.close(linger=0)  # nobody listens on free_port any more
     push = make_socket(context, zmq.PUSH, SocketConfig(linger_ms=0), connect=f"tcp://127.0.0.1:{free_port}")
-    assert send_message(push, encode("heartbeat", {}, {}, 0, "p"), zmq.NOBLOCK)  # queued, never deliverable
+    assert send_message(push, encode("batch_request", {}, {}, 0, "p"), zmq.NOBLOCK)  # queued, never deliverable
     push.close()
     terminated = threading.Event()
 
@@ -215,7 +211,7 @@ def test_heartbeat_over_real_sockets_declares_a_silent_peer_dead(sockets: Socket
     push, pull = push_pull(sockets, "tcp://127.0.0.1:*")
     heartbeat = Heartbeat.from_config(FAST)  # 50 ms interval, liveness 3
     for seq in range(3):
-        send_message(push, encode("heartbeat", {}, {}, seq, "peer"))
+        send_message(push, encode("batch_request", {}, {}, seq, "peer"))
     heard = 0
     start = time.monotonic()
     while not heartbeat.expired() and time.monotonic() - start < 5:
@@ -247,16 +243,7 @@ def test_heartbeat_liveness_counts_down_per_missed_interval() -> None:
         Heartbeat(interval_s=0, liveness=3)
 
 
-def test_backoff_doubles_up_to_the_cap_and_resets() -> None:
-    backoff = Backoff.from_config(SocketConfig(reconnect_ivl_ms=100, reconnect_ivl_max_ms=700))
-    assert [backoff.next_delay_s() for _ in range(5)] == [0.1, 0.2, 0.4, 0.7, 0.7]
-    backoff.reset()
-    assert backoff.next_delay_s() == 0.1
-    with pytest.raises(ValueError):
-        Backoff(initial_ms=500, max_ms=100)
-
-
-def test_republish_timer_and_latest_value_cache() -> None:
+def test_republish_timer_is_due_after_its_interval() -> None:
     clock = FakeClock()
     timer = RepublishTimer(2.0, clock=clock)
     assert timer.due()
@@ -265,8 +252,3 @@ def test_republish_timer_and_latest_value_cache() -> None:
     assert not timer.due()
     clock.now += 0.1
     assert timer.due()
-    cache: LatestValueCache[str] = LatestValueCache()
-    assert cache.get() is None and cache.version is None
-    assert cache.put(3, "v3") and not cache.put(2, "v2") and not cache.put(3, "again")
-    assert cache.get() == (3, "v3")
-    assert cache.put(4, "v4") and cache.version == 4

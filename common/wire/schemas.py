@@ -33,10 +33,6 @@ class Kind(StrEnum):
     (meta ``batch_id``) the replay's number for the batch."""
     BATCH_REPEAT = "batch_repeat"
     """replay -> learner: serve again the batch ``batch_id`` that the learner said it holds; ``uses`` only."""
-    HEARTBEAT = "heartbeat"
-    """any -> coordinator or peer: liveness only."""
-    STATS = "stats"
-    """any -> coordinator: a flat map of numbers in meta."""
 
 
 KINDS: tuple[str, ...] = tuple(kind.value for kind in Kind)
@@ -190,18 +186,9 @@ def batch_request_schema() -> MessageSchema:
                          limits=DecodeLimits(max_message_bytes=2**16, max_header_bytes=2**16, max_arrays=1))
 
 
-def heartbeat_schema() -> MessageSchema:
-    small = DecodeLimits(max_message_bytes=2**16, max_header_bytes=2**16)
-    return MessageSchema(kind=Kind.HEARTBEAT, limits=small)
-
-
-def stats_schema() -> MessageSchema:
-    return MessageSchema(kind=Kind.STATS, limits=DecodeLimits(max_message_bytes=2**20))
-
-
 def default_schemas(obs_shape: tuple[int, int, int, int] | None = None,
                     n_action_components: int | None = None) -> dict[str, MessageSchema]:
     """kind -> schema for every kind, for a socket that may carry several."""
     schemas = [trajectory_schema(obs_shape, n_action_components), batch_schema(obs_shape, n_action_components),
-               batch_repeat_schema(), weights_schema(), batch_request_schema(), heartbeat_schema(), stats_schema()]
+               batch_repeat_schema(), weights_schema(), batch_request_schema()]
     return {schema.kind: schema for schema in schemas}

@@ -7,18 +7,19 @@
   RECONNECT_IVL_MAX (exponential reconnect backoff), and ZMTP heartbeats on TCP.
 * :func:`recv_message` polls with a timeout: no receive in DisasterVC blocks forever.
 * :class:`Heartbeat` is the Paranoid Pirate liveness count: a peer is dead after
-  ``heartbeat_liveness`` intervals without hearing from it; :class:`Backoff` spaces reconnects.
+  ``heartbeat_liveness`` intervals without hearing from it (libzmq's RECONNECT_IVL / RECONNECT_IVL_MAX
+  space the reconnects).
 * PUB/SUB has the *slow joiner* problem: a subscriber only receives what is published after its
   connection and subscription reach the publisher, so a late joiner (or a restarted actor) would
-  never get the weights published before it. Pattern: the publisher keeps the latest value in a
-  :class:`LatestValueCache` and re-sends it whenever :class:`RepublishTimer` is due; subscribers
-  drop versions they already hold. Re-encode on each republish so ``seq`` keeps increasing::
+  never get the weights published before it. Pattern: the publisher keeps its latest (version, state)
+  and re-sends it whenever :class:`RepublishTimer` is due; subscribers drop versions they already
+  hold. Re-encode on each republish so ``seq`` keeps increasing (a peer's SequenceGuard refuses a
+  repeated one)::
 
-      cache.put(version, state)                       # on every new version: publish now
+      latest = (version, state)                       # on every new version: publish now
       ...
-      if timer.due() and (latest := cache.get()):     # in the publisher's loop
-          version, state = latest
-          send_message(pub, encode("weights", state, {"version": version}, next_seq(), me))
+      if timer.due():                                 # in the publisher's loop
+          send_message(pub, peer.encode("weights", latest[1], {"version": latest[0]}))
           timer.mark()
 """
 
@@ -28,13 +29,12 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from typing import Any
 
 import zmq
 
 from disastervc.common.wire.security import CurveKeys, apply_client, apply_server
 
-T = TypeVar("T")
 Clock = Callable[[], float]
 
 _SUPPORTED_TYPES = {zmq.PUSH, zmq.PULL, zmq.PUB, zmq.SUB, zmq.REQ, zmq.REP, zmq.DEALER, zmq.ROUTER,
@@ -247,30 +247,6 @@ class Heartbeat:
         self._last_sent = self._clock()
 
 
-class Backoff:
-    """Reconnect delays: initial, doubled after each failure, capped; ``reset()`` on success."""
-
-    def __init__(self, initial_ms: int, max_ms: int) -> None:
-        if initial_ms <= 0 or max_ms < initial_ms:
-            raise ValueError(f"need 0 < initial_ms <= max_ms, got {initial_ms!r}, {max_ms!r}")
-        self.initial_ms = initial_ms
-        self.max_ms = max_ms
-        self._next_ms = initial_ms
-
-    @classmethod
-    def from_config(cls, config: SocketConfig) -> Backoff:
-        initial_ms = max(config.reconnect_ivl_ms, 1)
-        return cls(initial_ms, max(config.reconnect_ivl_max_ms, initial_ms))
-
-    def next_delay_s(self) -> float:
-        delay_ms = self._next_ms
-        self._next_ms = min(self._next_ms * 2, self.max_ms)
-        return delay_ms / 1000.0
-
-    def reset(self) -> None:
-        self._next_ms = self.initial_ms
-
-
 class RepublishTimer:
     """Says when the publisher should re-send its latest value for late joiners (see module doc)."""
 
@@ -287,24 +263,3 @@ class RepublishTimer:
     def mark(self) -> None:
         """Call after every publish, new or repeated, so a fresh publish also resets the timer."""
         self._last = self._clock()
-
-
-class LatestValueCache(Generic[T]):
-    """The newest (version, value) seen; older versions are ignored, so it only moves forward."""
-
-    def __init__(self) -> None:
-        self._latest: tuple[int, T] | None = None
-
-    def put(self, version: int, value: T) -> bool:
-        """Stores ``value`` if ``version`` is newer than the held one; returns whether it did."""
-        if self._latest is not None and version <= self._latest[0]:
-            return False
-        self._latest = (version, value)
-        return True
-
-    def get(self) -> tuple[int, T] | None:
-        return self._latest
-
-    @property
-    def version(self) -> int | None:
-        return None if self._latest is None else self._latest[0]
