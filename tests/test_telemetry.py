@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ast
 import json
 import logging
 import os
@@ -24,6 +25,10 @@ from disastervc.common.telemetry.logging_setup import (
 from disastervc.common.telemetry.metrics import CATALOGUE, MetricsRegistry, check_metric_name, write_file_sd
 
 pytestmark = pytest.mark.timeout(30)
+REPO = Path(__file__).resolve().parents[1]
+METRICS_SOURCE = REPO / "common" / "telemetry" / "metrics.py"
+METRIC_NAME_LITERAL = re.compile(r"""["']dvc_""")
+"""A string that starts with a metric name (plain, f-, r- or b-string, any quotes)."""
 
 
 @pytest.fixture
@@ -92,6 +97,81 @@ def test_the_whole_catalogue_registers_and_is_exposed(registry: MetricsRegistry)
     for spec in CATALOGUE.values():
         expected = spec.name + ("_count" if spec.kind == "histogram" else "")
         assert expected in names, expected
+
+
+def project_sources() -> list[Path]:
+    """Every .py file of the processes (common/ and services/) except the catalogue itself."""
+    return sorted(path for folder in ("common", "services") for path in (REPO / folder).rglob("*.py")
+                  if path != METRICS_SOURCE)
+
+
+def test_no_metric_name_is_typed_outside_the_catalogue() -> None:
+    typed = [f"{path.relative_to(REPO)}:{number}: {line.strip()}" for path in project_sources()
+             for number, line in enumerate(path.read_text().splitlines(), 1) if METRIC_NAME_LITERAL.search(line)]
+    assert not typed, ("metric names belong in common/telemetry/metrics.py; use catalogue.X "
+                       "(metrics.create(catalogue.X), catalogue.X.name):\n" + "\n".join(typed))
+
+
+def catalogue_uses(tree: ast.AST) -> tuple[set[str], set[str]]:
+    """The names of the metrics module a source file uses, and those of them it creates metrics from (inside
+    a ``.create(...)`` call, or the table a comprehension of ``.create(...)`` iterates)."""
+    modules: set[str] = set()  # local names bound to the metrics module
+    direct: dict[str, str] = {}  # local name -> the metrics module's name it was imported as
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom) and node.module == "disastervc.common.telemetry":
+            modules |= {alias.asname or alias.name for alias in node.names if alias.name == "metrics"}
+        elif isinstance(node, ast.ImportFrom) and node.module == "disastervc.common.telemetry.metrics":
+            direct |= {alias.asname or alias.name: alias.name for alias in node.names}
+        elif isinstance(node, ast.Import):
+            modules |= {alias.asname for alias in node.names
+                        if alias.name == "disastervc.common.telemetry.metrics" and alias.asname}
+
+    def used(root: ast.AST) -> set[str]:
+        names = set()
+        for node in ast.walk(root):
+            if isinstance(node, ast.Attribute) and isinstance(node.value, ast.Name) and node.value.id in modules:
+                names.add(node.attr)
+            elif isinstance(node, ast.Name) and node.id in direct:
+                names.add(direct[node.id])
+        return names
+
+    def creates(root: ast.AST) -> bool:
+        return any(isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "create"
+                   for node in ast.walk(root))
+
+    created: set[str] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Attribute) and node.func.attr == "create":
+            for argument in [*node.args, *node.keywords]:
+                created |= used(argument)
+        elif isinstance(node, (ast.ListComp, ast.SetComp, ast.GeneratorExp, ast.DictComp)):
+            element = node.value if isinstance(node, ast.DictComp) else node.elt
+            if creates(element):
+                for generator in node.generators:
+                    created |= used(generator.iter)
+    return used(tree), created
+
+
+def test_every_catalogue_entry_is_created_by_a_process_and_the_catalogue_lists_them_all() -> None:
+    entries = {name: value for name, value in vars(m).items() if isinstance(value, m.MetricSpec)}
+    assert sorted(spec.name for spec in entries.values()) == sorted(CATALOGUE)
+    tables = {name: [entry for entry, spec in entries.items() if spec in value.values()]
+              for name, value in vars(m).items()
+              if isinstance(value, dict) and value and all(isinstance(v, m.MetricSpec) for v in value.values())}
+    referenced: set[str] = set()
+    created: set[str] = set()
+    for path in project_sources():
+        uses, creations = catalogue_uses(ast.parse(path.read_text()))
+        referenced |= uses
+        created |= creations
+
+    def entries_in(names: set[str]) -> set[str]:
+        return {entry for name in names for entry in ([name] if name in entries else tables.get(name, []))}
+
+    unused = sorted(set(entries) - entries_in(referenced))
+    assert not unused, f"catalogue entries nothing uses (delete them): {unused}"
+    not_created = sorted(set(entries) - entries_in(created))
+    assert not not_created, f"catalogue entries no process creates with metrics.create: {not_created}"
 
 
 def test_two_registries_in_one_process_do_not_clash() -> None:

@@ -15,8 +15,8 @@ import json
 import os
 import re
 import threading
-from collections.abc import Sequence
-from dataclasses import dataclass
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, replace
 from pathlib import Path
 from socketserver import ThreadingMixIn
 from typing import Any, Generic, Literal, TypeVar, cast, overload
@@ -48,6 +48,10 @@ class MetricSpec(Generic[MetricT]):
     labels: tuple[str, ...] = ()
     buckets: tuple[float, ...] | None = None
 
+    def with_buckets(self, buckets: Iterable[float]) -> MetricSpec[MetricT]:
+        """This entry with bucket bounds known only at run time (a histogram's, e.g. up to the replay's b_K)."""
+        return replace(self, buckets=tuple(buckets))
+
 
 @overload
 def _spec(name: str, kind: Literal["counter"], doc: str, labels: tuple[str, ...] = (),
@@ -65,6 +69,10 @@ def _spec(name: str, kind: MetricKind, doc: str, labels: tuple[str, ...] = (),
 
 
 # --- the catalogue: every metric a DisasterVC service exports -------------------------------------
+# The only place a dvc_ name is written: services create their metrics with ``metrics.create(catalogue.X)``
+# and the coordinator reads scraped samples by ``catalogue.X.name`` (tests/test_telemetry.py checks both).
+
+# actors (and the learner in synchronous mode)
 ENV_STEPS = _spec("dvc_env_steps_total", "counter", "Environment slots stepped (one per env per slot).")
 EPISODES = _spec("dvc_episodes_total", "counter", "Episodes finished (terminated or truncated).")
 EPISODE_ZETA = _spec("dvc_episode_zeta_ratio", "gauge", "Data collection ratio zeta of the last episode.")
@@ -80,14 +88,30 @@ EPISODE_METRICS = {"zeta": EPISODE_ZETA, "sigma": EPISODE_SIGMA, "kappa": EPISOD
 EPISODE_GAUGE_SCALE = {"energy_kj": 1000.0}
 """Gauges in base units: the energy in joules (the episode reports kJ); 1 for the others."""
 TRAJECTORIES_SENT = _spec("dvc_trajectory_batches_sent_total", "counter", "Trajectory batches an actor sent.")
+TRAJECTORIES_DROPPED = _spec("dvc_trajectory_batches_dropped_total", "counter",
+                             "Trajectory batches dropped (reason: hwm at the actor, evicted at the replay).",
+                             ("reason",))
+WEIGHT_VERSION = _spec("dvc_actor_weight_version", "gauge", "Weight version an actor acts with.", ("actor",))
+ACTOR_POLICY_LAG = _spec("dvc_actor_policy_lag_versions", "gauge",
+                         "Newest weight version seen minus the version acting.", ("actor",))
+WEIGHT_BROADCAST_LATENCY = _spec("dvc_weight_broadcast_latency_seconds", "histogram",
+                                 "Time from the learner publishing weights to an actor loading them.",
+                                 buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5))
+ACTOR_SEND_BLOCKED = _spec("dvc_actor_send_blocked_total", "counter",
+                           "Send attempts that timed out because the replay pushed back.")
+ACTOR_SECONDS = _spec("dvc_actor_seconds_total", "counter", "Where the actor's time goes: env, policy, "
+                      "encode, waiting (for the replay to take a batch), other.", ("part",))
+
+# every service
+MESSAGES_REJECTED = _spec("dvc_messages_rejected_total", "counter",
+                          "Messages of any kind refused (reason = ProtocolError.reason or 'invalid').", ("reason",))
+
+# replay
 TRAJECTORIES_RECEIVED = _spec("dvc_trajectory_batches_received_total", "counter",
                               "Trajectory batches the replay accepted.")
 TRAJECTORIES_REJECTED = _spec("dvc_trajectory_batches_rejected_total", "counter",
                               "Trajectory batches refused by decode (reason: ProtocolError.reason).",
                               ("reason",))
-TRAJECTORIES_DROPPED = _spec("dvc_trajectory_batches_dropped_total", "counter",
-                             "Trajectory batches dropped (reason: hwm at the actor, evicted at the replay).",
-                             ("reason",))
 TRAJECTORIES_IN_FLIGHT_AT_STOP = _spec(
     "dvc_trajectory_batches_in_flight_at_stop_total", "counter",
     "Trajectory batches that reached the replay after its stop began: checked and counted, not stored "
@@ -95,12 +119,25 @@ TRAJECTORIES_IN_FLIGHT_AT_STOP = _spec(
 REPLAY_INTAKE = _spec("dvc_replay_intake_batches_total", "counter",
                       "Valid trajectory batches by actor and outcome: accepted into the RER, set_aside (the actor "
                       "was over its share), refused (over its share with one set aside).", ("actor", "outcome"))
-MESSAGES_REJECTED = _spec("dvc_messages_rejected_total", "counter",
-                          "Messages of any kind refused (reason = ProtocolError.reason or 'invalid').", ("reason",))
-REPLAY_STORED = _spec("dvc_replay_stored_sequences", "gauge", "Sequences held in the replay buffer.")
-REPLAY_OCCUPANCY = _spec("dvc_replay_occupancy_ratio", "gauge", "Replay buffer fill, stored / capacity.")
-REPLAY_USES = _spec("dvc_replay_sequence_uses", "histogram", "Times a sequence was replayed before eviction.",
-                    buckets=(1, 2, 3, 4, 5, 6, 8, 10, 15, 20))
+REPLAY_BATCHES_SERVED = _spec("dvc_replay_batches_served_total", "counter", "Batches sent to the learner.")
+REPLAY_BATCHES_REPEATED = _spec("dvc_replay_batches_repeated_total", "counter",
+                                "Uses sent as a batch_repeat: the id only, the learner held the batch.")
+REPLAY_BATCHES_DROPPED = _spec("dvc_replay_batches_dropped_total", "counter",
+                               "Batches evicted before their b_K uses (learner too slow).")
+REPLAY_TRANSITIONS_DROPPED = _spec("dvc_replay_transitions_dropped_total", "counter",
+                                   "Transitions evicted before their b_K uses.")
+REPLAY_OCCUPANCY = _spec("dvc_replay_occupancy_batches", "gauge", "Batches the RER holds now.")
+REPLAY_CAPACITY = _spec("dvc_replay_capacity_batches", "gauge", "RER capacity b_M.")
+REPLAY_USES = _spec("dvc_replay_uses_per_batch", "histogram", "Uses a batch had when it was served.")
+"""Its buckets are 1..b_K, known when the replay starts: created with :meth:`MetricSpec.with_buckets`."""
+REPLAY_STALE_REQUESTS = _spec("dvc_replay_stale_requests_total", "counter",
+                              "Requests dropped because their learner connection was gone.")
+REPLAY_REQUESTS_WAITING = _spec("dvc_replay_learner_requests_waiting", "gauge", "Learner requests not yet answered.")
+REPLAY_REQUESTS_DROPPED = _spec("dvc_replay_requests_dropped_total", "counter",
+                                "Waiting requests dropped with their connection (full_pipe: it asks and does not "
+                                "read; gone: it disconnected).", ("reason",))
+
+# learner
 LEARNER_UPDATES = _spec("dvc_learner_updates_total", "counter", "Gradient updates the learner made.")
 LEARNER_TRANSITIONS = _spec("dvc_learner_transitions_total", "counter", "Transitions (T x B) learned from.")
 LEARNER_TRANSITIONS_RATE = _spec("dvc_learner_transitions_per_second", "gauge",
@@ -111,26 +148,33 @@ LEARNER_UPDATE_STAT = _spec("dvc_learner_update_stat", "gauge",
 POLICY_LAG = _spec("dvc_learner_policy_lag_versions", "histogram",
                    "Learner weight version minus the behaviour weight version of consumed sequences.",
                    buckets=(0, 1, 2, 3, 5, 8, 13, 21, 34, 55))
-WEIGHT_VERSION = _spec("dvc_actor_weight_version", "gauge", "Weight version an actor acts with.", ("actor",))
 WEIGHTS_PUBLISHED = _spec("dvc_weights_published_total", "counter", "Weight messages the learner published.")
-WEIGHT_BROADCAST_LATENCY = _spec("dvc_weight_broadcast_latency_seconds", "histogram",
-                                 "Time from the learner publishing weights to an actor loading them.",
-                                 buckets=(0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5))
+LEARNER_WEIGHT_VERSION = _spec("dvc_learner_weight_version", "gauge", "Newest weight version published.")
+LEARNER_BATCHES_RECEIVED = _spec("dvc_learner_batches_received_total", "counter",
+                                 "Batches received from the replay, by the actor that made them.", ("actor",))
+LEARNER_WAIT_SECONDS = _spec("dvc_learner_wait_seconds_total", "counter", "Time spent waiting for batches.")
+LEARNER_UPDATE_SECONDS = _spec("dvc_learner_update_seconds_total", "counter", "Time spent in updates.")
+LEARNER_CHECKPOINTS = _spec("dvc_learner_checkpoints_total", "counter", "Checkpoints written.")
+LEARNER_UPDATES_SKIPPED = _spec("dvc_learner_updates_skipped_total", "counter",
+                                "Updates not made: the loss or gradient norm was not finite.")
+
+# coordinator
 PROCESS_RESTARTS = _spec("dvc_process_restarts_total", "counter", "Processes the coordinator restarted.",
                          ("service",))
-PEERS_EXPIRED = _spec("dvc_peer_expired_total", "counter", "Peers declared dead by the heartbeat.", ("peer",))
+CLUSTER_ENV_STEPS = _spec("dvc_cluster_env_steps", "gauge", "Env steps taken by all actors so far.")
+CLUSTER_PROCESSES_RUNNING = _spec("dvc_cluster_processes_running", "gauge", "Child processes alive.")
 
-CATALOGUE: dict[str, MetricSpec[Any]] = {
-    spec.name: spec for spec in (
-        ENV_STEPS, EPISODES, EPISODE_ZETA, EPISODE_SIGMA, EPISODE_KAPPA, EPISODE_XI, EPISODE_ENERGY, EPISODE_RETURN,
-        TRAJECTORIES_SENT,
-        TRAJECTORIES_RECEIVED, TRAJECTORIES_REJECTED, TRAJECTORIES_DROPPED, MESSAGES_REJECTED, REPLAY_STORED,
-        REPLAY_OCCUPANCY, REPLAY_USES, LEARNER_UPDATES, LEARNER_TRANSITIONS, LEARNER_TRANSITIONS_RATE,
-        LEARNER_LOSS, LEARNER_UPDATE_STAT, POLICY_LAG, WEIGHT_VERSION, WEIGHTS_PUBLISHED, WEIGHT_BROADCAST_LATENCY,
-        PROCESS_RESTARTS, PEERS_EXPIRED,
-    )
-}
-"""Metric name (as exposed) -> spec."""
+
+def _catalogue(entries: Sequence[object]) -> dict[str, MetricSpec[Any]]:
+    specs = [entry for entry in entries if isinstance(entry, MetricSpec)]
+    by_name = {spec.name: spec for spec in specs}
+    if len(by_name) != len(specs):
+        raise ValueError("two catalogue entries have the same metric name")
+    return by_name
+
+
+CATALOGUE: dict[str, MetricSpec[Any]] = _catalogue(list(globals().values()))
+"""Metric name (as exposed) -> spec: every entry above."""
 
 
 def check_metric_name(name: str, kind: MetricKind) -> None:

@@ -79,15 +79,11 @@ class ActorService:
         self.m_sent = metrics.create(catalogue.TRAJECTORIES_SENT)
         self.m_dropped = metrics.create(catalogue.TRAJECTORIES_DROPPED)
         self.m_version = metrics.create(catalogue.WEIGHT_VERSION).labels(actor=label)
-        self.m_lag = metrics.gauge("dvc_actor_policy_lag_versions",
-                                   "Newest weight version seen minus the version acting.", ("actor",)).labels(
-            actor=label)
+        self.m_lag = metrics.create(catalogue.ACTOR_POLICY_LAG).labels(actor=label)
         self.m_latency = metrics.create(catalogue.WEIGHT_BROADCAST_LATENCY)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
-        self.m_blocked = metrics.counter("dvc_actor_send_blocked_total",
-                                         "Send attempts that timed out because the replay pushed back.")
-        self.m_seconds = metrics.counter("dvc_actor_seconds_total", "Where the actor's time goes: env, policy, "
-                                         "encode, waiting (for the replay to take a batch), other.", ("part",))
+        self.m_blocked = metrics.create(catalogue.ACTOR_SEND_BLOCKED)
+        self.m_seconds = metrics.create(catalogue.ACTOR_SECONDS)
 
     # -- weights --------------------------------------------------------------------------------------
     def _take_weights(self, timeout_ms: int) -> bool:

@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from disastervc.common.telemetry.metrics import LEARNER_UPDATES
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 
 DEFAULT_TARGETS = ("actor0", "learner", "replay", "replay:TERM")
@@ -80,7 +81,7 @@ class FaultInjector:
     def _learner_updates(self) -> float:
         learner = self._processes().get("learner")
         text = scrape_text(learner.get("metrics_host", "127.0.0.1"), learner["metrics_port"]) if learner else None
-        return total(parse_samples(text), "dvc_learner_updates_total") if text else -1.0
+        return total(parse_samples(text), LEARNER_UPDATES.name) if text else -1.0
 
     def _run(self) -> None:
         started = time.monotonic()

@@ -140,8 +140,8 @@ class ClusterRun:
         self.metrics = MetricsRegistry("coordinator")
         self.metrics_port = metrics_port
         self.m_restarts = self.metrics.create(catalogue.PROCESS_RESTARTS)
-        self.m_env_steps = self.metrics.gauge("dvc_cluster_env_steps", "Env steps taken by all actors so far.")
-        self.m_running = self.metrics.gauge("dvc_cluster_processes_running", "Child processes alive.")
+        self.m_env_steps = self.metrics.create(catalogue.CLUSTER_ENV_STEPS)
+        self.m_running = self.metrics.create(catalogue.CLUSTER_PROCESSES_RUNNING)
         self.view = ClusterView()
         self.last_metrics_text: dict[str, str] = {}
         self.training_episodes: dict[str, float] = {}
@@ -263,13 +263,13 @@ class ClusterRun:
                         if report is not None:
                             reports[spec.name] = report
                 self._write_timeline(timeline, time.perf_counter() - started, reports)
-                env_steps = self.view.count("dvc_env_steps_total")
+                env_steps = self.view.count(catalogue.ENV_STEPS.name)
                 curves.add(env_steps, reports, self.last_metrics_text.get("learner"))
                 self.training_episodes = curves.recent_means()
                 self.m_env_steps.set(env_steps)
                 self.m_running.set(supervisor.running())
-                progress.update(env_steps, self.view.count("dvc_learner_updates_total"),
-                                self.view.count("dvc_episodes_total"), self.view.latest_episode)
+                progress.update(env_steps, self.view.count(catalogue.LEARNER_UPDATES.name),
+                                self.view.count(catalogue.EPISODES.name), self.view.latest_episode)
                 if env_steps >= self.train.total_env_steps:
                     log.info("env-step budget reached (%d)", env_steps)
                     return []
@@ -283,10 +283,10 @@ class ClusterRun:
         """One JSON line per scrape: the run's counters and the episodes finished since the last one
         (each process's newest; the curves of ``timeline.jsonl`` that a cluster run is read by)."""
         view = self.view
-        line = {"wall_s": round(wall_s, 2), "env_steps": view.count("dvc_env_steps_total"),
-                "updates": view.count("dvc_learner_updates_total"),
-                "transitions": view.count("dvc_learner_transitions_total"),
-                "episodes": view.count("dvc_episodes_total"), "episode_reports": reports}
+        line = {"wall_s": round(wall_s, 2), "env_steps": view.count(catalogue.ENV_STEPS.name),
+                "updates": view.count(catalogue.LEARNER_UPDATES.name),
+                "transitions": view.count(catalogue.LEARNER_TRANSITIONS.name),
+                "episodes": view.count(catalogue.EPISODES.name), "episode_reports": reports}
         timeline.write(json.dumps(line) + "\n")
         timeline.flush()
 
@@ -314,11 +314,11 @@ class ClusterRun:
         view = self.view
         summary: dict[str, Any] = {
             "algo": self.train.algo, "scene": self.train.scene, "run_dir": str(self.run_dir),
-            "env_steps": view.count("dvc_env_steps_total"), "episodes": view.count("dvc_episodes_total"),
+            "env_steps": view.count(catalogue.ENV_STEPS.name), "episodes": view.count(catalogue.EPISODES.name),
             "updates": 0, "weight_version": view.weight_version, "wall_s": round(wall_s, 1),
-            **view.transport(), "messages_rejected": view.count("dvc_messages_rejected_total"),
-            "replay_batches_dropped": view.count("dvc_replay_batches_dropped_total"),
-            "replay_batches_served": view.count("dvc_replay_batches_served_total"),
+            **view.transport(), "messages_rejected": view.count(catalogue.MESSAGES_REJECTED.name),
+            "replay_batches_dropped": view.count(catalogue.REPLAY_BATCHES_DROPPED.name),
+            "replay_batches_served": view.count(catalogue.REPLAY_BATCHES_SERVED.name),
             "restarts": {m.spec.name: m.restarts for m in supervisor.processes.values()},
             "failed": failed, "training_episodes": self.training_episodes,
             "last_training_episode": view.latest_episode, "checkpoint": None, "evaluation": {},
@@ -328,7 +328,7 @@ class ClusterRun:
         if self.cluster.hosts:
             # the learner's checkpoints are on its host: without a shared run directory the final
             # evaluation below finds none, and the update count comes from its last scrape
-            summary["updates"] = view.count("dvc_learner_updates_total")
+            summary["updates"] = view.count(catalogue.LEARNER_UPDATES.name)
             summary["hosts"] = hosts_summary(self.cluster.hosts)
             for name, managed in supervisor.processes.items():
                 summary["processes"][name]["host"] = managed.spec.remote or managed.spec.host
@@ -349,20 +349,20 @@ class ClusterRun:
             entry: dict[str, Any] = {"pids": managed.pids, "exit_codes": managed.exit_codes,
                                      "restarts": managed.restarts,
                                      "counters": "final" if name in self.final_counters else "last_scrape"}
-            for key, metric in (("env_steps", "dvc_env_steps_total"), ("updates", "dvc_learner_updates_total"),
-                                ("weight_version", "dvc_actor_weight_version"),
-                                ("batches_sent", "dvc_trajectory_batches_sent_total"),
-                                ("batches_received", "dvc_trajectory_batches_received_total"),
-                                ("batches_in_flight_at_stop", catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP.name),
-                                ("batches_served", "dvc_replay_batches_served_total")):
-                if metric in samples:
-                    entry[key] = total(samples, metric)
-            if "dvc_trajectory_batches_dropped_total" in samples:
-                entry["batches_unsent_at_stop"] = total(samples, "dvc_trajectory_batches_dropped_total",
+            for key, spec in (("env_steps", catalogue.ENV_STEPS), ("updates", catalogue.LEARNER_UPDATES),
+                              ("weight_version", catalogue.WEIGHT_VERSION),
+                              ("batches_sent", catalogue.TRAJECTORIES_SENT),
+                              ("batches_received", catalogue.TRAJECTORIES_RECEIVED),
+                              ("batches_in_flight_at_stop", catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP),
+                              ("batches_served", catalogue.REPLAY_BATCHES_SERVED)):
+                if spec.name in samples:
+                    entry[key] = total(samples, spec.name)
+            if catalogue.TRAJECTORIES_DROPPED.name in samples:
+                entry["batches_unsent_at_stop"] = total(samples, catalogue.TRAJECTORIES_DROPPED.name,
                                                         reason="stopped")
-            if "dvc_learner_batches_received_total" in samples:
+            if catalogue.LEARNER_BATCHES_RECEIVED.name in samples:
                 entry["batches_by_actor"] = {labels.get("actor", "?"): value for labels, value
-                                             in samples["dvc_learner_batches_received_total"]}
+                                             in samples[catalogue.LEARNER_BATCHES_RECEIVED.name]}
             report[name] = entry
         return report
 

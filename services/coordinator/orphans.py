@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from disastervc.common.telemetry.metrics import LEARNER_UPDATES
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 
 COORDINATOR = "coordinator"
@@ -110,7 +111,7 @@ def _learner_updates(services: dict[str, dict]) -> float:
     if learner is None or not learner.get("metrics_port"):
         return -1.0
     text = scrape_text(learner.get("metrics_host") or "127.0.0.1", learner["metrics_port"])
-    return total(parse_samples(text), "dvc_learner_updates_total") if text else -1.0
+    return total(parse_samples(text), LEARNER_UPDATES.name) if text else -1.0
 
 
 def check_coordinator_kill(up_args: list[str], run_dir: Path, warmup_s: float) -> OrphanCheck:

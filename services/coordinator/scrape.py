@@ -9,12 +9,12 @@ from dataclasses import dataclass, field
 
 from prometheus_client.parser import text_string_to_metric_families
 
-from disastervc.common.telemetry.metrics import EPISODE_GAUGE_SCALE, EPISODE_METRICS, TRAJECTORIES_IN_FLIGHT_AT_STOP
+from disastervc.common.telemetry import metrics as catalogue
 
 Samples = dict[str, list[tuple[dict[str, str], float]]]
 UNSENT_AT_STOP = "unsent_at_stop"
 """Batches an actor made but did not send because the stop came first (dropped, reason "stopped")."""
-EPISODE_GAUGES = {name: spec.name for name, spec in EPISODE_METRICS.items()}
+EPISODE_GAUGES = {name: spec.name for name, spec in catalogue.EPISODE_METRICS.items()}
 
 
 def scrape_text(host: str, port: int, timeout_s: float = 2.0) -> str | None:
@@ -67,12 +67,12 @@ class ClusterView:
     lost_held: float = 0.0
     """Batches held by a replay that then restarted (as of its last scrape before): lost with it."""
 
-    COUNTERS = ("dvc_env_steps_total", "dvc_episodes_total", "dvc_trajectory_batches_sent_total",
-                "dvc_trajectory_batches_received_total", "dvc_trajectory_batches_rejected_total",
-                TRAJECTORIES_IN_FLIGHT_AT_STOP.name, "dvc_messages_rejected_total",
-                "dvc_trajectory_batches_dropped_total", "dvc_replay_batches_dropped_total",
-                "dvc_replay_batches_served_total", "dvc_learner_updates_total", "dvc_learner_transitions_total")
-    LABELLED_COUNTERS = {UNSENT_AT_STOP: ("dvc_trajectory_batches_dropped_total", {"reason": "stopped"})}
+    COUNTERS = tuple(spec.name for spec in (
+        catalogue.ENV_STEPS, catalogue.EPISODES, catalogue.TRAJECTORIES_SENT, catalogue.TRAJECTORIES_RECEIVED,
+        catalogue.TRAJECTORIES_REJECTED, catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP, catalogue.MESSAGES_REJECTED,
+        catalogue.TRAJECTORIES_DROPPED, catalogue.REPLAY_BATCHES_DROPPED, catalogue.REPLAY_BATCHES_SERVED,
+        catalogue.LEARNER_UPDATES, catalogue.LEARNER_TRANSITIONS))
+    LABELLED_COUNTERS = {UNSENT_AT_STOP: (catalogue.TRAJECTORIES_DROPPED.name, {"reason": "stopped"})}
     """Totals of one labelled series, under their own key."""
 
     def update(self, process: str, samples: Samples | None) -> dict[str, float] | None:
@@ -80,32 +80,32 @@ class ClusterView:
         finished an episode since its previous scrape (None otherwise)."""
         if samples is None:
             return None
-        episodes_counter = self.counters.get("dvc_episodes_total")
+        episodes_counter = self.counters.get(catalogue.EPISODES.name)
         episodes_before = episodes_counter.last.get(process) if episodes_counter else None
         self._count_lost_held(process, samples)
         for name in self.COUNTERS:
             self.counters.setdefault(name, MonotonicTotal()).observe(process, total(samples, name))
         for key, (name, labels) in self.LABELLED_COUNTERS.items():
             self.counters.setdefault(key, MonotonicTotal()).observe(process, total(samples, name, **labels))
-        if "dvc_learner_weight_version" in samples:
-            self.weight_version = int(total(samples, "dvc_learner_weight_version"))
-        episodes = total(samples, "dvc_episodes_total")
+        if catalogue.LEARNER_WEIGHT_VERSION.name in samples:
+            self.weight_version = int(total(samples, catalogue.LEARNER_WEIGHT_VERSION.name))
+        episodes = total(samples, catalogue.EPISODES.name)
         if episodes <= 0 or episodes == episodes_before:
             return None
-        report = {key: total(samples, name) / EPISODE_GAUGE_SCALE.get(key, 1.0)
+        report = {key: total(samples, name) / catalogue.EPISODE_GAUGE_SCALE.get(key, 1.0)
                   for key, name in EPISODE_GAUGES.items() if name in samples}
         self.latest_episode.update(report)
         return report
 
     def _count_lost_held(self, process: str, samples: Samples) -> None:
         """A replay whose received count went down was restarted: what it held at the scrape before is lost."""
-        if "dvc_replay_occupancy_batches" not in samples:
+        if catalogue.REPLAY_OCCUPANCY.name not in samples:
             return
-        received = self.counters.get("dvc_trajectory_batches_received_total")
+        received = self.counters.get(catalogue.TRAJECTORIES_RECEIVED.name)
         before = received.last.get(process) if received else None
-        if before is not None and total(samples, "dvc_trajectory_batches_received_total") < before:
+        if before is not None and total(samples, catalogue.TRAJECTORIES_RECEIVED.name) < before:
             self.lost_held += self.held.get(process, 0.0)
-        self.held[process] = total(samples, "dvc_replay_occupancy_batches")
+        self.held[process] = total(samples, catalogue.REPLAY_OCCUPANCY.name)
 
     def count(self, name: str) -> int:
         counter = self.counters.get(name)
@@ -115,10 +115,10 @@ class ClusterView:
         """The summary's account of trajectory batches (the keys of
         :data:`~disastervc.common.training.summary.TRANSPORT_KEYS`): every batch an actor sent was taken
         into the RER, refused, in flight at the stop (it reached the replay while it stopped) or lost."""
-        sent = self.count("dvc_trajectory_batches_sent_total")
-        received = self.count("dvc_trajectory_batches_received_total")
-        rejected = self.count("dvc_trajectory_batches_rejected_total")
-        in_flight = self.count(TRAJECTORIES_IN_FLIGHT_AT_STOP.name)
+        sent = self.count(catalogue.TRAJECTORIES_SENT.name)
+        received = self.count(catalogue.TRAJECTORIES_RECEIVED.name)
+        rejected = self.count(catalogue.TRAJECTORIES_REJECTED.name)
+        in_flight = self.count(catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP.name)
         return {"trajectory_batches_sent": sent, "trajectory_batches_received": received,
                 "trajectory_batches_rejected": rejected, "batches_in_flight_at_stop": in_flight,
                 "batches_unsent_at_stop": self.count(UNSENT_AT_STOP),

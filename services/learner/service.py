@@ -143,15 +143,13 @@ class LearnerService:
         self.m_stats = metrics.create(catalogue.LEARNER_UPDATE_STAT)
         self.m_lag = metrics.create(catalogue.POLICY_LAG)
         self.m_published = metrics.create(catalogue.WEIGHTS_PUBLISHED)
-        self.m_version = metrics.gauge("dvc_learner_weight_version", "Newest weight version published.")
+        self.m_version = metrics.create(catalogue.LEARNER_WEIGHT_VERSION)
         self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
-        self.m_batches = metrics.counter("dvc_learner_batches_received_total",
-                                         "Batches received from the replay, by the actor that made them.", ("actor",))
-        self.m_wait = metrics.counter("dvc_learner_wait_seconds_total", "Time spent waiting for batches.")
-        self.m_update_s = metrics.counter("dvc_learner_update_seconds_total", "Time spent in updates.")
-        self.m_checkpoints = metrics.counter("dvc_learner_checkpoints_total", "Checkpoints written.")
-        self.m_skipped = metrics.counter("dvc_learner_updates_skipped_total",
-                                         "Updates not made: the loss or gradient norm was not finite.")
+        self.m_batches = metrics.create(catalogue.LEARNER_BATCHES_RECEIVED)
+        self.m_wait = metrics.create(catalogue.LEARNER_WAIT_SECONDS)
+        self.m_update_s = metrics.create(catalogue.LEARNER_UPDATE_SECONDS)
+        self.m_checkpoints = metrics.create(catalogue.LEARNER_CHECKPOINTS)
+        self.m_skipped = metrics.create(catalogue.LEARNER_UPDATES_SKIPPED)
         self.m_env_steps = metrics.create(catalogue.ENV_STEPS)  # synchronous mode only
         self.m_episodes = metrics.create(catalogue.EPISODES)
         self.m_episode = {name: metrics.create(spec) for name, spec in catalogue.EPISODE_METRICS.items()}

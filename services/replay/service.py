@@ -140,24 +140,18 @@ class ReplayService:
         self.m_rejected_trajectories = metrics.create(catalogue.TRAJECTORIES_REJECTED)
         self.m_intake = metrics.create(catalogue.REPLAY_INTAKE)
         self.m_in_flight_at_stop = metrics.create(catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP)
-        self.m_served = metrics.counter("dvc_replay_batches_served_total", "Batches sent to the learner.")
-        self.m_repeats = metrics.counter("dvc_replay_batches_repeated_total",
-                                         "Uses sent as a batch_repeat: the id only, the learner held the batch.")
-        self.m_dropped_batches = metrics.counter(
-            "dvc_replay_batches_dropped_total", "Batches evicted before their b_K uses (learner too slow).")
-        self.m_dropped_transitions = metrics.counter(
-            "dvc_replay_transitions_dropped_total", "Transitions evicted before their b_K uses.")
-        self.m_occupancy = metrics.gauge("dvc_replay_occupancy_batches", "Batches the RER holds now.")
-        self.m_capacity = metrics.gauge("dvc_replay_capacity_batches", "RER capacity b_M.")
+        self.m_served = metrics.create(catalogue.REPLAY_BATCHES_SERVED)
+        self.m_repeats = metrics.create(catalogue.REPLAY_BATCHES_REPEATED)
+        self.m_dropped_batches = metrics.create(catalogue.REPLAY_BATCHES_DROPPED)
+        self.m_dropped_transitions = metrics.create(catalogue.REPLAY_TRANSITIONS_DROPPED)
+        self.m_occupancy = metrics.create(catalogue.REPLAY_OCCUPANCY)
+        self.m_capacity = metrics.create(catalogue.REPLAY_CAPACITY)
         self.m_capacity.set(self.replay.capacity)
-        self.m_uses = metrics.histogram("dvc_replay_uses_per_batch", "Uses a batch had when it was served.",
-                                        buckets=tuple(float(k) for k in range(1, self.replay.max_uses + 1)))
-        self.m_stale = metrics.counter("dvc_replay_stale_requests_total",
-                                       "Requests dropped because their learner connection was gone.")
-        self.m_waiting = metrics.gauge("dvc_replay_learner_requests_waiting", "Learner requests not yet answered.")
-        self.m_dropped_requests = metrics.counter(
-            "dvc_replay_requests_dropped_total", "Waiting requests dropped with their connection (full_pipe: it "
-            "asks and does not read; gone: it disconnected).", ("reason",))
+        self.m_uses = metrics.create(catalogue.REPLAY_USES.with_buckets(
+            float(k) for k in range(1, self.replay.max_uses + 1)))
+        self.m_stale = metrics.create(catalogue.REPLAY_STALE_REQUESTS)
+        self.m_waiting = metrics.create(catalogue.REPLAY_REQUESTS_WAITING)
+        self.m_dropped_requests = metrics.create(catalogue.REPLAY_REQUESTS_DROPPED)
 
     def run(self, stop, drain=None) -> None:  # noqa: ANN001 - StopSignal or threading.Event; DrainRequest
         """Serve until ``stop``. Once ``drain`` is set (the run is stopping: the actors stop and flush),
