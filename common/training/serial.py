@@ -14,14 +14,15 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from disastervc.common.algos.config import AlgoConfig
+from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
-from disastervc.common.algos.rer import RepetitiveReplay
+from disastervc.common.sim.batched import FinishedEpisode
 from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.learned_policies import evaluate_actor_policy
+from disastervc.common.training.local_rounds import LocalRounds, replay_for
 from disastervc.common.training.progress import Progress
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.run_spec import ResolvedRun
@@ -71,11 +72,6 @@ class TrainSummary:
                 "training_episodes": self.training_episodes}
 
 
-def replay_for(config: AlgoConfig) -> RepetitiveReplay:
-    """RER with b_M batches of b_K uses (section 4.1.1); without RER a one-slot, one-use queue."""
-    return RepetitiveReplay(capacity=config.b_M, max_uses=config.b_K)
-
-
 class SerialTrainer:
     """Runs ``TrainConfig`` to its env-step budget, with checkpoints, TensorBoard and progress."""
 
@@ -93,6 +89,7 @@ class SerialTrainer:
                                               self.algo.unroll_length, seed=config.seed * 1000 + index))
         self.learner = Learner(self.algo, env.obs_shape, env.n_uvs, env.action_dims, device=config.device)
         self.replay = replay_for(self.algo)
+        self.rounds = LocalRounds(self.workers, self.replay, self._collected, self._update)
         self.tracker = EpisodeTracker()
         self.env_steps = 0
         self.show_progress = show_progress
@@ -179,31 +176,17 @@ class SerialTrainer:
         return False
 
     def train_round(self) -> dict[str, float]:
-        """Each worker in turn unrolls once and its batch goes into the RER; before a batch is added to
-        a full RER, the learner updates on what the RER serves (the batch at the indicator m, which
-        then scrolls to (m + 1) mod b_M) until a slot frees, i.e. until a batch retires at its b_K-th
-        use. So, as in the distributed form, the RER holds up to b_M batches, every batch is used
-        exactly b_K times (none is evicted unserved) and the learner makes b_K updates per batch on
-        average; the first b_M batches only fill it. Without RER (b_M = b_K = 1) every batch is used
-        once, right before the next is added. Returns the last update's stats ({} while filling)."""
-        stats: dict[str, float] = {}
-        for worker in self.workers:
-            batch, finished, _ = worker.collect()
-            self.env_steps += batch.n_transitions
-            self.tracker.add(finished)
-            while self.replay.occupancy >= self.replay.capacity:
-                stats = self._update_from_replay()
-            self.replay.add(batch, batch.n_transitions)
-        if self.replay.capacity == 1:  # no RER: use the batch now, not one worker later
-            stats = self._update_from_replay()
-        return stats
+        """Each worker unrolls once into the RER, the learner trains on what it serves
+        (:class:`~disastervc.common.training.local_rounds.LocalRounds`); the last update's stats."""
+        return self.rounds.run_round()
 
-    def _update_from_replay(self) -> dict[str, float]:
-        first_use = self.replay.peek_uses() == 0
-        item = self.replay.sample()
-        assert item is not None, "the learner only samples a non-empty RER"
+    def _collected(self, batch: TrajectoryBatch, finished: list[FinishedEpisode]) -> None:
+        self.env_steps += batch.n_transitions
+        self.tracker.add(finished)
+
+    def _update(self, batch: TrajectoryBatch, first_use: bool) -> dict[str, float]:
         self.learner.set_progress(self.env_steps / self.config.total_env_steps)
-        stats = stats_to_dict(self.learner.update(item, first_use=first_use))
+        stats = stats_to_dict(self.learner.update(batch, first_use=first_use))
         if self.learner.should_publish():
             self._broadcast(*self.learner.publish_weights())
         return stats
