@@ -91,10 +91,25 @@ def test_a_batch_goes_to_a_live_learner_not_to_a_vanished_one(replay):
 def test_actions_outside_the_action_space_are_rejected_and_not_stored(replay):
     cluster, service, context = replay
     push(context, cluster, batch(action_value=9), seq=1)  # 9 >= n_polar = 5
-    assert wait_until(lambda: service.m_rejected.labels(reason="invalid")._value.get() == 1)
+    assert wait_until(lambda: service.peer.rejected.labels(reason="invalid")._value.get() == 1)
     assert service.replay.occupancy == 0
     push(context, cluster, batch(action_value=4), seq=2)
     assert wait_until(lambda: service.replay.occupancy == 1)
+
+
+def test_a_repeated_trajectory_message_is_refused_as_a_duplicate(replay):
+    """The replay's wire peer: per sender, sequence numbers must rise, so a message sent again (a
+    replay attack, or a duplicate) is counted and not stored twice."""
+    cluster, service, context = replay
+    push(context, cluster, batch(), seq=5)
+    assert wait_until(lambda: service.replay.occupancy == 1)
+    push(context, cluster, batch(), seq=5)
+    push(context, cluster, batch(), seq=4)
+    assert wait_until(lambda: service.peer.rejected.labels(reason="duplicate")._value.get() == 2)
+    assert service.m_rejected_trajectories.labels(reason="duplicate")._value.get() == 2
+    assert service.replay.occupancy == 1
+    push(context, cluster, batch(), seq=6)
+    assert wait_until(lambda: service.replay.occupancy == 2)
 
 
 def ask(dealer: zmq.Socket, seq: int, held: object = None):
@@ -131,7 +146,7 @@ def test_a_request_with_a_malformed_held_list_is_rejected(replay, held):
     dealer = context.socket(zmq.DEALER)
     dealer.connect(cluster.batches)
     dealer.send_multipart(encode("batch_request", {}, {"batch_size": 6, "held": held}, 1, "test-learner"))
-    assert wait_until(lambda: service.m_rejected.labels(reason="meta")._value.get() == 1)
+    assert wait_until(lambda: service.peer.rejected.labels(reason="meta")._value.get() == 1)
     assert not service.waiting
     push(context, cluster, batch(), seq=1)
     assert ask(dealer, 2, held=[]).kind == "batch"  # and it still answers a well-formed request
@@ -181,8 +196,8 @@ def test_a_flood_of_requests_from_one_connection_is_capped_and_a_learner_is_serv
     flood = 1000
     for seq in range(1, flood + 1):
         flooder.send_multipart(encode("batch_request", {}, {"batch_size": 6}, seq, "flooder"))
-    assert wait_until(lambda: service.m_rejected.labels(reason="flood")._value.get() == flood - service.max_outstanding,
-                      seconds=60)
+    refused = flood - service.max_outstanding
+    assert wait_until(lambda: service.peer.rejected.labels(reason="flood")._value.get() == refused, seconds=60)
     assert len(service.waiting) == service.max_outstanding == 2 * cluster.batch_prefetch
     learner = request(context, cluster, flood + 1)  # asks after the flooder's requests that were let in
     assert wait_until(lambda: len(service.waiting) == service.max_outstanding + 1)

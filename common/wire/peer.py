@@ -65,15 +65,16 @@ class Peer:
         """The message, checked against ``expect`` (and ``signer``'s signature) and not a duplicate of one
         already taken from its sender; None when it was rejected (counted and logged as ``what``)."""
         try:
-            return self.accept(decode(frames, expect, signer=signer))
+            return self.parse(frames, expect, signer)
         except ProtocolError as exc:
             self.reject(exc.reason, what, exc.detail)
             return None
 
-    def accept(self, message: Message) -> Message:
-        """``message`` if its sequence number is above the last one taken from its sender, else
-        ProtocolError("duplicate")."""
-        return self.guard.accept(message)
+    def parse(self, frames: Sequence[Any], expect: MessageSchema | Mapping[str, MessageSchema] | None,
+              signer: Signer | None = None) -> Message:
+        """:meth:`decode` for a caller that checks more before it counts a refusal once: raises
+        ProtocolError (decode's, or "duplicate") and the caller ends in :meth:`reject`."""
+        return self.guard.accept(decode(frames, expect, signer=signer))
 
     def reject(self, reason: str, what: str, detail: str) -> None:
         """Count a refused message under ``reason`` and log it (at most every 10 s per reason)."""

@@ -23,11 +23,10 @@ from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.sim.batched import FinishedEpisode
 from disastervc.common.sim.core import EPISODE_METRIC_NAMES
 from disastervc.common.telemetry import metrics as catalogue
-from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.run_spec import ResolvedRun
-from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.peer import Peer
 from disastervc.common.wire.schemas import DecodeLimits, weights_schema
 from disastervc.common.wire.security import load_service_keys, load_weights_signer
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
@@ -61,14 +60,12 @@ class ActorService:
         tensor_bytes = sum(t.numel() * t.element_size() for t in self.policy.model.state_dict().values())
         self.push = make_socket(self.context, zmq.PUSH, cluster.sockets, connect=cluster.trajectories,
                                 zmtp_heartbeat=False, security=self.keys)  # the replay pushes back by not reading
-        self.sender = sender_id(f"actor{actor_id}")
-        self.seq = 0
+        self.peer = Peer(f"actor{actor_id}", metrics, log)
         self.newest_seen = 0
         self.weights_sender = ""
         header_bytes = DecodeLimits().max_header_bytes
         self.schema = weights_schema(DecodeLimits(max_message_bytes=2 * (tensor_bytes + header_bytes)))
         self.signer = load_weights_signer(cluster)  # set: only weights that verify are loaded
-        self.rejections = RateLimitedLogger(log, interval_s=10.0)
         self._metrics(metrics)
 
     def _metrics(self, metrics: MetricsRegistry) -> None:
@@ -81,7 +78,6 @@ class ActorService:
         self.m_version = metrics.create(catalogue.WEIGHT_VERSION).labels(actor=label)
         self.m_lag = metrics.create(catalogue.ACTOR_POLICY_LAG).labels(actor=label)
         self.m_latency = metrics.create(catalogue.WEIGHT_BROADCAST_LATENCY)
-        self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_blocked = metrics.create(catalogue.ACTOR_SEND_BLOCKED)
         self.m_seconds = metrics.create(catalogue.ACTOR_SECONDS)
 
@@ -91,25 +87,21 @@ class ActorService:
         newest = None
         frames = recv_message(self.sub, timeout_ms, copy=False)
         while frames is not None:
-            try:
-                message = decode(frames, self.schema, signer=self.signer)
+            message = self.peer.decode(frames, self.schema, "weights", signer=self.signer)
+            if message is not None:
                 # a restarted learner (new sender id) may count versions from a lower number again
                 if message.sender != self.weights_sender:
                     newest, self.weights_sender, self.newest_seen = message, message.sender, 0
                 elif message.meta["version"] > max(self.policy.version, newest.meta["version"] if newest else 0):
                     newest = message
                 self.newest_seen = max(self.newest_seen, message.meta["version"])
-            except ProtocolError as exc:
-                self.m_rejected.labels(reason=exc.reason).inc()
-                self.rejections.warning(exc.reason, "rejected weights (%s): %s", exc.reason, exc.detail)
             frames = recv_message(self.sub, 0, copy=False)
         if newest is None:
             return False
         try:
             self.policy.load_weights(int(newest.meta["version"]), {k: np.array(v) for k, v in newest.arrays.items()})
         except ValueError as exc:
-            self.m_rejected.labels(reason="invalid").inc()
-            self.rejections.warning("invalid", "weights do not fit the policy: %s", exc)
+            self.peer.reject("invalid", "weights", f"they do not fit the policy: {exc}")
             return False
         published_at = newest.meta.get("published_at")
         if isinstance(published_at, float):
@@ -140,7 +132,7 @@ class ActorService:
                 self._record_episodes(finished)
                 encoded = time.perf_counter()
                 meta = {"actor_id": self.actor_id, "episodes": [_episode_meta(e) for e in finished]}
-                frames = encode("trajectory", batch.arrays(), meta, self._next_seq(), self.sender)
+                frames = self.peer.encode("trajectory", batch.arrays(), meta)
                 queued = time.perf_counter()
                 sent = self._send(frames, stop)
                 if sent:
@@ -176,10 +168,6 @@ class ActorService:
             self.m_episodes.inc()
             for name, gauge in self.m_episode.items():
                 gauge.set(getattr(episode, name) * catalogue.EPISODE_GAUGE_SCALE.get(name, 1.0))
-
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
 
 
 def _episode_meta(episode: FinishedEpisode) -> dict[str, float]:

@@ -29,22 +29,23 @@ from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.cluster.config import ClusterConfig
+from disastervc.common.sim.batched import FinishedEpisode
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
 from disastervc.common.training.episodes import EpisodeTracker
+from disastervc.common.training.local_rounds import LocalRounds, replay_for
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.scalars import stats_to_dict
 from disastervc.common.wire.bounds import bounds_for_run, with_frame_cap
-from disastervc.common.wire.protocol import ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.peer import Peer
+from disastervc.common.wire.protocol import ProtocolError
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_repeat_schema, batch_schema
 from disastervc.common.wire.security import (
     load_service_keys,
     load_weights_signer,
-    start_authenticator,
-    stop_authenticator,
 )
 from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
 
@@ -112,13 +113,11 @@ class LearnerService:
         self.context: zmq.Context = zmq.Context.instance()
         # a server for the actors (PUB) and a client of the replay (DEALER); None: no CURVE
         self.keys = load_service_keys(cluster, server=True, client="learner")
-        self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
+        self.peer = Peer("learner", metrics, log, context=self.context, server_keys=self.keys)
         self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights, security=self.keys,
                                role="weights")
         self.dealer: zmq.Socket | None = None
         self.signer = load_weights_signer(cluster)  # None: weights go unsigned
-        self.sender = sender_id("learner")
-        self.seq = 0
         self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
         self.republish = RepublishTimer(cluster.republish_interval_s)
         self.bounds = bounds_for_run(run, cluster)
@@ -130,7 +129,7 @@ class LearnerService:
         if held is None:
             held = min(self.algo.b_M + cluster.batch_prefetch + 2, MAX_HELD_BATCHES) if self.algo.use_rer else 0
         self.held = HeldBatches(held)
-        self.rejections = RateLimitedLogger(log, interval_s=10.0)
+        self.warnings = RateLimitedLogger(log, interval_s=10.0)
         self.last_checkpoint_update = self.learner.updates
         self._metrics(metrics)
 
@@ -144,7 +143,6 @@ class LearnerService:
         self.m_lag = metrics.create(catalogue.POLICY_LAG)
         self.m_published = metrics.create(catalogue.WEIGHTS_PUBLISHED)
         self.m_version = metrics.create(catalogue.LEARNER_WEIGHT_VERSION)
-        self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_batches = metrics.create(catalogue.LEARNER_BATCHES_RECEIVED)
         self.m_wait = metrics.create(catalogue.LEARNER_WAIT_SECONDS)
         self.m_update_s = metrics.create(catalogue.LEARNER_UPDATE_SECONDS)
@@ -170,7 +168,7 @@ class LearnerService:
     # -- weights ------------------------------------------------------------------------------------
     def _publish(self, version: int, weights: dict[str, np.ndarray]) -> None:
         meta = {"version": version, "updates": self.learner.updates, "published_at": time.time()}
-        frames = encode("weights", weights, meta, self._next_seq(), self.sender, signer=self.signer)
+        frames = self.peer.encode("weights", weights, meta, signer=self.signer)
         send_message(self.pub, frames, zmq.NOBLOCK)
         self.republish.mark()
         self.m_version.set(version)
@@ -182,10 +180,6 @@ class LearnerService:
             self.m_published.inc()
         elif self.republish.due():
             self._publish(*self.latest)
-
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
 
     # -- the batch channel (Lazy Pirate: a silent replay gets a fresh socket and fresh requests) -------
     def _open_dealer(self) -> None:
@@ -199,7 +193,7 @@ class LearnerService:
     def _request_batch(self) -> None:
         assert self.dealer is not None
         meta = {"batch_size": self.algo.batch_size, "held": self.held.ids()}
-        frames = encode("batch_request", {}, meta, self._next_seq(), self.sender)
+        frames = self.peer.encode("batch_request", {}, meta)
         send_message(self.dealer, frames, zmq.NOBLOCK)
 
     def _receive_batch(self, timeout_ms: int) -> tuple[TrajectoryBatch, bool] | None:
@@ -215,8 +209,10 @@ class LearnerService:
             self._request_batch()  # keep the credit: one request out for every batch taken (listing it if held)
 
     def _take_batch(self, frames: list) -> tuple[TrajectoryBatch, bool] | None:
+        message = self.peer.decode(frames, self.schemas, "a batch")
+        if message is None:
+            return None
         try:
-            message = decode(frames, self.schemas)
             batch_id = message.meta.get("batch_id")  # required in a batch_repeat, optional in a batch
             self.bounds.check_actor_id(message.meta.get("actor_id"))  # a label: from a bounded set
             if message.kind == "batch_repeat":
@@ -240,12 +236,10 @@ class LearnerService:
                 if isinstance(batch_id, int) and not isinstance(batch_id, bool):
                     self.held.keep(message.sender, batch_id, batch)
         except ProtocolError as exc:
-            self.m_rejected.labels(reason=exc.reason).inc()
-            self.rejections.warning(exc.reason, "rejected a batch (%s): %s", exc.reason, exc.detail)
+            self.peer.reject(exc.reason, "a batch", exc.detail)
             return None
         except ValueError as exc:
-            self.m_rejected.labels(reason="invalid").inc()
-            self.rejections.warning("invalid", "rejected a batch: %s", exc)
+            self.peer.reject("invalid", "a batch", str(exc))
             return None
         self.m_batches.labels(actor=str(message.meta["actor_id"])).inc()
         uses = message.arrays.get("uses")  # optional in a batch: a batch without it is fresh
@@ -267,8 +261,7 @@ class LearnerService:
             self.pub.close(linger=0)
             if self.dealer is not None:
                 self.dealer.close(linger=0)
-            stop_authenticator(self.authenticator)  # after the server socket it guards
-            self.authenticator = None
+            self.peer.close()  # after the server socket its authenticator guards
 
     def _run_from_replay(self, stop) -> None:  # noqa: ANN001
         self._open_dealer()
@@ -296,19 +289,28 @@ class LearnerService:
                 window_started, window_transitions = time.perf_counter(), 0
 
     def _run_synchronous(self, stop) -> None:  # noqa: ANN001
-        envs = self.run_spec.make_envs(self.algo.sequences_per_batch)
+        """Step envs here and train on each batch as it comes (CA2C's classical form): the serial
+        trainer's loop (LocalRounds) with one worker, whose policy takes every update's weights."""
         policy = ActorPolicy(self.obs_shape, self.n_uvs, self.action_dims, self.algo)
         policy.load_weights(*self.latest)
-        worker = RolloutWorker(envs, policy, self.algo.unroll_length, seed=self.train.seed)
-        while not stop.is_set():
-            batch, finished, _ = worker.collect()
-            self.env_steps += batch.n_transitions
-            self.m_env_steps.inc(batch.n_transitions)
-            self._record_episodes(finished)
-            self._update(batch)
-            policy.load_weights(self.learner.weight_version, self.learner.weights())
+        worker = RolloutWorker(self.run_spec.make_envs(self.algo.sequences_per_batch), policy,
+                               self.algo.unroll_length, seed=self.train.seed)
 
-    def _record_episodes(self, finished: list) -> None:
+        def update(batch: TrajectoryBatch, first_use: bool) -> dict[str, float]:
+            self._update(batch, first_use)
+            policy.load_weights(self.learner.weight_version, self.learner.weights())
+            return {}
+
+        rounds = LocalRounds([worker], replay_for(self.algo), self._collected, update)
+        while not stop.is_set():
+            rounds.run_round()
+
+    def _collected(self, batch: TrajectoryBatch, finished: list[FinishedEpisode]) -> None:
+        self.env_steps += batch.n_transitions
+        self.m_env_steps.inc(batch.n_transitions)
+        self._record_episodes(finished)
+
+    def _record_episodes(self, finished: list[FinishedEpisode]) -> None:
         self.tracker.add(finished)
         for episode in finished:
             self.m_episodes.inc()
@@ -325,7 +327,7 @@ class LearnerService:
         self.m_update_s.inc(time.perf_counter() - started)
         if self.learner.skipped_updates > skipped:
             self.m_skipped.inc()
-            self.rejections.warning("skipped", "skipped an update: loss %s, gradient norm %s (not finite)",
+            self.warnings.warning("skipped", "skipped an update: loss %s, gradient norm %s (not finite)",
                                     stats.get("total_loss"), stats.get("grad_norm"))
             return
         self.m_updates.inc()

@@ -53,9 +53,10 @@ from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
 from disastervc.common.wire.bounds import TrajectoryBounds, with_frame_cap
-from disastervc.common.wire.protocol import Message, ProtocolError, decode, encode, sender_id
+from disastervc.common.wire.peer import Peer
+from disastervc.common.wire.protocol import Message, ProtocolError
 from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_request_schema, trajectory_schema
-from disastervc.common.wire.security import load_service_keys, start_authenticator, stop_authenticator
+from disastervc.common.wire.security import load_service_keys
 from disastervc.common.wire.sockets import make_socket, recv_message, send_message
 from disastervc.services.replay.intake import FairIntake
 
@@ -112,7 +113,7 @@ class ReplayService:
         self.replay: RepetitiveReplay[StoredBatch] = RepetitiveReplay(capacity, max_uses)
         self.context: zmq.Context = zmq.Context.instance()
         self.keys = load_service_keys(cluster, server=True)  # None: no CURVE (every endpoint on loopback)
-        self.authenticator = start_authenticator(self.context, self.keys) if self.keys else None
+        self.peer = Peer("replay", metrics, log, context=self.context, server_keys=self.keys)
         # no ZMTP heartbeats: it stops reading on purpose when full
         self.pull = make_socket(self.context, zmq.PULL, pull_sockets, bind=cluster.trajectories,
                                 zmtp_heartbeat=False, security=self.keys, role="trajectories")
@@ -129,14 +130,11 @@ class ReplayService:
         limits = bounds.decode_limits(self.obs_shape, n_action_components) if bounds else None
         self.trajectory_schema = trajectory_schema(self.obs_shape, n_action_components, limits)
         self.request_schema = batch_request_schema()
-        self.sender = sender_id("replay")
-        self.seq = 0
-        self.rejections = RateLimitedLogger(log, interval_s=10.0)
+        self.warnings = RateLimitedLogger(log, interval_s=10.0)
         self._metrics(metrics)
 
     def _metrics(self, metrics: MetricsRegistry) -> None:
         self.m_received = metrics.create(catalogue.TRAJECTORIES_RECEIVED)
-        self.m_rejected = metrics.create(catalogue.MESSAGES_REJECTED)
         self.m_rejected_trajectories = metrics.create(catalogue.TRAJECTORIES_REJECTED)
         self.m_intake = metrics.create(catalogue.REPLAY_INTAKE)
         self.m_in_flight_at_stop = metrics.create(catalogue.TRAJECTORIES_IN_FLIGHT_AT_STOP)
@@ -267,7 +265,7 @@ class ReplayService:
     def _decoded(self, frames: list) -> Message | None:
         """The message, its frames and actor id checked, or None when it was rejected (counted by reason)."""
         try:
-            message = decode(frames, self.trajectory_schema)
+            message = self.peer.parse(frames, self.trajectory_schema)
             if self.bounds is not None:
                 self.bounds.check_actor_id(message.meta["actor_id"])
         except ProtocolError as exc:
@@ -294,10 +292,9 @@ class ReplayService:
         return batch
 
     def _reject(self, reason: str, detail: str, trajectory: bool = False) -> None:
-        self.m_rejected.labels(reason=reason).inc()
         if trajectory:  # counted apart too: the summary's lost batches are those neither taken nor refused
             self.m_rejected_trajectories.labels(reason=reason).inc()
-        self.rejections.warning(reason, "rejected a message (%s): %s", reason, detail)
+        self.peer.reject(reason, "a trajectory batch" if trajectory else "a batch request", detail)
 
     def _drain_requests(self) -> None:
         for _ in range(DRAIN_PER_POLL):
@@ -306,7 +303,7 @@ class ReplayService:
                 return
             identity = bytes(getattr(frames[0], "buffer", frames[0]))
             try:
-                held = held_batch_ids(decode(frames[1:], self.request_schema).meta)
+                held = held_batch_ids(self.peer.parse(frames[1:], self.request_schema).meta)
                 if self.outstanding[identity] >= self.max_outstanding:
                     self._remember_flooder(identity)
                     raise ProtocolError("flood", f"a connection asked for more than {self.max_outstanding} "
@@ -339,8 +336,8 @@ class ReplayService:
         uses = np.full(stored.batch.n_sequences, use, dtype=np.int64)
         meta = {"actor_id": stored.actor_id, "sent_at": time.time(), "batch_id": stored.batch_id}
         if repeat:
-            return encode("batch_repeat", {"uses": uses}, meta, self._next_seq(), self.sender)
-        return encode("batch", {**stored.batch.arrays(), "uses": uses}, meta, self._next_seq(), self.sender)
+            return self.peer.encode("batch_repeat", {"uses": uses}, meta)
+        return self.peer.encode("batch", {**stored.batch.arrays(), "uses": uses}, meta)
 
     def _send_to_a_waiting_learner(self, stored: StoredBatch, use: int) -> tuple[Request | None, bool]:
         """Offer the batch's ``use``-th use to the oldest request whose learner connection still exists (a
@@ -386,18 +383,13 @@ class ReplayService:
         if dropped:
             self.waiting = deque(request for request in self.waiting if request.identity != identity)
         self.m_dropped_requests.labels(reason=reason).inc(dropped + 1)
-        self.rejections.warning(f"dropped-{reason}", "dropped %d waiting requests of a learner connection (%s)",
+        self.warnings.warning(f"dropped-{reason}", "dropped %d waiting requests of a learner connection (%s)",
                                 dropped + 1, reason)
-
-    def _next_seq(self) -> int:
-        self.seq += 1
-        return self.seq
 
     def close(self) -> None:
         self.pull.close(linger=0)
         self.router.close(linger=0)
-        stop_authenticator(self.authenticator)  # after the server sockets: it guards their handshakes
-        self.authenticator = None
+        self.peer.close()  # after the server sockets: its authenticator guards their handshakes
         stats = self.replay.stats()
         log.info("replay stopped: added %d, served %d, dropped %d batches (%d transitions)",
                  stats.added_total, stats.served_total, stats.dropped_batches, stats.dropped_transitions)
