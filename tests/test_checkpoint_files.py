@@ -57,3 +57,31 @@ def test_resume_takes_only_a_checkpoint_of_the_same_algorithm_config(tmp_path):
     save_checkpoint(tmp_path, 4, {"step": 4})  # written without its config
     with pytest.raises(CheckpointError, match="does not say which algorithm config"):
         load_resume_checkpoint(tmp_path, trained)
+
+
+def test_both_trainers_save_and_resume_through_one_layout(tmp_path):
+    """save_training_checkpoint / resume_training: what the serial trainer and the learner service
+    write and read back, under the one rule that the algorithm config must be the same."""
+    from disastervc.common.algos.config import make_algo_config
+    from disastervc.common.algos.learner import Learner
+    from disastervc.common.sim.scene import load_scene
+    from disastervc.common.sim.spec import EnvSpec
+    from disastervc.common.training.checkpoint import resume_training, save_training_checkpoint
+
+    scene = load_scene("tiny")
+    env = EnvSpec.of(scene, scene.sim_params())
+    algo = make_algo_config("impala", conv_channels=(4, 8), fc_width=16)
+    learner = Learner(algo, env.obs_shape, env.n_uvs, env.action_dims)
+    learner.updates = 7
+    path = save_training_checkpoint(tmp_path, learner, env_steps=1200, episodes=5, scene="tiny",
+                                    fresh_transitions=900)
+    assert path.name == "update-000000007.pth"
+    again = Learner(algo, env.obs_shape, env.n_uvs, env.action_dims)
+    resumed = resume_training(tmp_path, again)
+    assert resumed is not None and (resumed.env_steps, resumed.episodes, resumed.fresh_transitions) == (1200, 5, 900)
+    assert again.updates == 7
+    other = Learner(make_algo_config("impala", conv_channels=(4, 8), fc_width=32), env.obs_shape, env.n_uvs,
+                    env.action_dims)
+    with pytest.raises(CheckpointError, match="fc_width 16 there, 32 now"):
+        resume_training(tmp_path, other)
+    assert resume_training(tmp_path / "empty", again) is None

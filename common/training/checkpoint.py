@@ -11,10 +11,14 @@ import os
 import re
 import tempfile
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+
+if TYPE_CHECKING:
+    from disastervc.common.algos.learner import Learner
 
 log = logging.getLogger(__name__)
 
@@ -109,6 +113,39 @@ def load_resume_checkpoint(folder: Path, algo: dict[str, Any], map_location: str
                               f"{', ...' if len(differ) > 6 else ''}): resume with the settings it was "
                               "trained with, or start a new run")
     return path, document
+
+
+@dataclass(frozen=True)
+class Resumed:
+    """Where a resumed run continues: the checkpoint it read and the run's counters at that point."""
+
+    path: Path
+    env_steps: int
+    episodes: int
+    fresh_transitions: int
+    """Transitions of first uses trained on (the learner service's lr_schedule progress); 0 if not kept."""
+
+
+def save_training_checkpoint(folder: Path, learner: Learner, *, env_steps: int, episodes: int, scene: str,
+                             **extra: Any) -> Path:
+    """The one checkpoint layout of both trainers (the serial trainer and the learner service): the
+    algorithm config (what :func:`load_resume_checkpoint` compares), the learner's state, the run's
+    counters and ``extra`` (plain values only), numbered by the learner's updates."""
+    payload = {"algo": learner.config.to_dict(), "learner": learner.state_dict(), "env_steps": env_steps,
+               "episodes": episodes, "scene": scene, **extra}
+    return save_checkpoint(folder, learner.updates, payload)
+
+
+def resume_training(folder: Path, learner: Learner, map_location: str | torch.device = "cpu") -> Resumed | None:
+    """Load into ``learner`` the newest checkpoint in ``folder`` that its config may continue
+    (:func:`load_resume_checkpoint`); None when there is none."""
+    found = load_resume_checkpoint(folder, learner.config.to_dict(), map_location=map_location)
+    if found is None:
+        return None
+    path, document = found
+    learner.load_state_dict(document["learner"])
+    return Resumed(path=path, env_steps=int(document.get("env_steps", 0)), episodes=int(document.get("episodes", 0)),
+                   fresh_transitions=int(document.get("fresh_transitions", 0)))
 
 
 def latest_checkpoint(folder: Path) -> Path | None:

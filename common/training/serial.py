@@ -18,7 +18,7 @@ from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.learner import Learner
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.sim.batched import FinishedEpisode
-from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
+from disastervc.common.training.checkpoint import resume_training, save_training_checkpoint
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.learned_policies import evaluate_actor_policy
@@ -98,25 +98,21 @@ class SerialTrainer:
         self._broadcast(*self.learner.publish_weights())
 
     def _resume(self) -> None:
-        found = load_resume_checkpoint(self.run_dir / "checkpoints", self.algo.to_dict(),
-                                       map_location=self.config.device)
-        if found is None:  # asked for explicitly, unlike a restarted learner service's resume
+        resumed = resume_training(self.run_dir / "checkpoints", self.learner, map_location=self.config.device)
+        if resumed is None:  # asked for explicitly, unlike a restarted learner service's resume
             raise FileNotFoundError(f"--resume: no checkpoint in {self.run_dir / 'checkpoints'}")
-        path, document = found
-        self.learner.load_state_dict(document["learner"])
-        self.env_steps = int(document["env_steps"])
-        self.tracker.episodes = int(document["episodes"])
-        log.info("resumed from %s at update %d, %d env steps", path, self.learner.updates, self.env_steps)
+        self.env_steps = resumed.env_steps
+        self.tracker.episodes = resumed.episodes
+        log.info("resumed from %s at update %d, %d env steps", resumed.path, self.learner.updates, self.env_steps)
 
     def _broadcast(self, version: int, weights: dict[str, np.ndarray]) -> None:
         for worker in self.workers:
             worker.policy.load_weights(version, weights)
 
     def checkpoint(self) -> Path:
-        payload = {"algo": self.algo.to_dict(), "learner": self.learner.state_dict(),
-                   "env_steps": self.env_steps, "episodes": self.tracker.episodes,
-                   "scene": self.scene.name, "train_config": json.dumps(self.config.to_dict())}
-        return save_checkpoint(self.run_dir / "checkpoints", self.learner.updates, payload)
+        return save_training_checkpoint(self.run_dir / "checkpoints", self.learner, env_steps=self.env_steps,
+                                        episodes=self.tracker.episodes, scene=self.scene.name,
+                                        train_config=json.dumps(self.config.to_dict()))
 
     def run(self, stop: StopRequest | None = None) -> TrainSummary:
         """Train to the budget or until ``stop`` is set; either way checkpoint, evaluate (a

@@ -33,7 +33,7 @@ from disastervc.common.sim.batched import FinishedEpisode
 from disastervc.common.telemetry import metrics as catalogue
 from disastervc.common.telemetry.logging_setup import RateLimitedLogger
 from disastervc.common.telemetry.metrics import MetricsRegistry
-from disastervc.common.training.checkpoint import load_resume_checkpoint, save_checkpoint
+from disastervc.common.training.checkpoint import resume_training, save_training_checkpoint
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.local_rounds import LocalRounds, replay_for
 from disastervc.common.training.rollout import RolloutWorker
@@ -153,16 +153,13 @@ class LearnerService:
         self.m_episode = {name: metrics.create(spec) for name, spec in catalogue.EPISODE_METRICS.items()}
 
     def _resume(self) -> None:
-        found = load_resume_checkpoint(self.run_dir / "checkpoints", self.algo.to_dict(),
-                                       map_location=self.train.device)
-        if found is None:  # a learner restarted before its first checkpoint
+        resumed = resume_training(self.run_dir / "checkpoints", self.learner, map_location=self.train.device)
+        if resumed is None:  # a learner restarted before its first checkpoint
             log.warning("--resume: no checkpoint in %s, starting fresh", self.run_dir / "checkpoints")
             return
-        path, document = found
-        self.learner.load_state_dict(document["learner"])
-        self.env_steps = int(document.get("env_steps", 0))
-        self.fresh_transitions = int(document.get("fresh_transitions", 0))
-        log.info("resumed from %s: update %d, weight version %d", path, self.learner.updates,
+        self.env_steps, self.fresh_transitions = resumed.env_steps, resumed.fresh_transitions
+        self.tracker.episodes = resumed.episodes
+        log.info("resumed from %s: update %d, weight version %d", resumed.path, self.learner.updates,
                  self.learner.weight_version)
 
     # -- weights ------------------------------------------------------------------------------------
@@ -344,10 +341,9 @@ class LearnerService:
             self.checkpoint()
 
     def checkpoint(self) -> Path:
-        payload = {"algo": self.algo.to_dict(), "learner": self.learner.state_dict(),
-                   "env_steps": self.env_steps, "episodes": self.tracker.episodes, "scene": self.scene.name,
-                   "fresh_transitions": self.fresh_transitions}
-        path = save_checkpoint(self.run_dir / "checkpoints", self.learner.updates, payload)
+        path = save_training_checkpoint(self.run_dir / "checkpoints", self.learner, env_steps=self.env_steps,
+                                        episodes=self.tracker.episodes, scene=self.scene.name,
+                                        fresh_transitions=self.fresh_transitions)
         self.last_checkpoint_update = self.learner.updates
         self.m_checkpoints.inc()
         log.info("checkpoint %s (update %d, weight version %d)", path, self.learner.updates,
