@@ -154,7 +154,7 @@ def test_a_request_with_a_malformed_held_list_is_rejected(replay, held):
 
 
 def test_the_learner_keeps_the_most_recently_used_batches_of_the_current_replay():
-    from disastervc.services.learner.service import HeldBatches
+    from disastervc.services.learner.batches import HeldBatches
 
     held = HeldBatches(capacity=2)
     first, second, third = batch(1), batch(2), batch(3)

@@ -8,9 +8,9 @@ the coordinator knows (the curves of ``dvc-train``), so the learner writes no ev
 ``ca2c`` is synchronous advantage actor-critic: with ``synchronous=True`` the learner steps its own
 envs with the current weights and updates on each fresh batch (no actors, no replay).
 
-A batch from the wire is checked against :class:`TrajectoryBounds` (T, B, magnitudes, the actor id,
-a weight version no newer than the newest published) before it is used or kept; an update whose loss
-or gradient norm is still not finite is skipped and counted (``dvc_learner_updates_skipped_total``).
+The batch channel to the replay, and the checks a batch from the wire passes before it is used or
+kept, are :class:`~disastervc.services.learner.batches.ReplayClient`'s; an update whose loss or
+gradient norm is still not finite is skipped and counted (``dvc_learner_updates_skipped_total``).
 """
 
 from __future__ import annotations
@@ -18,7 +18,6 @@ from __future__ import annotations
 import logging
 import os
 import time
-from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
@@ -39,55 +38,18 @@ from disastervc.common.training.local_rounds import LocalRounds, replay_for
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.scalars import stats_to_dict
-from disastervc.common.wire.bounds import bounds_for_run, with_frame_cap
+from disastervc.common.wire.bounds import bounds_for_run
 from disastervc.common.wire.peer import Peer
-from disastervc.common.wire.protocol import ProtocolError
-from disastervc.common.wire.schemas import MAX_HELD_BATCHES, batch_repeat_schema, batch_schema
+from disastervc.common.wire.schemas import MAX_HELD_BATCHES
 from disastervc.common.wire.security import (
     load_service_keys,
     load_weights_signer,
 )
-from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, recv_message, send_message
+from disastervc.common.wire.sockets import Heartbeat, RepublishTimer, make_socket, send_message
+from disastervc.services.learner.batches import HeldBatches, ReplayClient
 
 log = logging.getLogger(__name__)
 LOSS_TERMS = ("total_loss", "policy_loss", "value_loss", "entropy", "pc_loss")
-
-
-class HeldBatches:
-    """The batches this learner was sent whole, by the replay's ``batch_id``, the most recently used
-    kept: a batch_repeat (a later use of one of them) is served from here. Only the current replay's
-    batches are kept (a restarted replay numbers its batches afresh)."""
-
-    def __init__(self, capacity: int) -> None:
-        self.capacity = capacity
-        self.replay: str | None = None
-        self._batches: OrderedDict[int, TrajectoryBatch] = OrderedDict()
-
-    def ids(self) -> list[int]:
-        return list(self._batches)
-
-    def keep(self, replay: str, batch_id: int, batch: TrajectoryBatch) -> None:
-        if self.capacity == 0:
-            return
-        if replay != self.replay:
-            self.replay = replay
-            self._batches.clear()
-        self._batches[batch_id] = batch
-        self._batches.move_to_end(batch_id)
-        while len(self._batches) > self.capacity:
-            self._batches.popitem(last=False)
-
-    def get(self, replay: str, batch_id: int) -> TrajectoryBatch | None:
-        """The batch, or None; a batch_repeat from another replay (a restarted one, whose ids name
-        other batches) also empties the store, so that the next requests list nothing of the old one."""
-        if replay != self.replay:
-            self.replay = replay
-            self._batches.clear()
-            return None
-        batch = self._batches.get(batch_id)
-        if batch is not None:
-            self._batches.move_to_end(batch_id)
-        return batch
 
 
 class LearnerService:
@@ -116,19 +78,14 @@ class LearnerService:
         self.peer = Peer("learner", metrics, log, context=self.context, server_keys=self.keys)
         self.pub = make_socket(self.context, zmq.PUB, cluster.sockets, bind=cluster.weights, security=self.keys,
                                role="weights")
-        self.dealer: zmq.Socket | None = None
         self.signer = load_weights_signer(cluster)  # None: weights go unsigned
         self.latest: tuple[int, dict[str, np.ndarray]] = self.learner.publish_weights()
         self.republish = RepublishTimer(cluster.republish_interval_s)
-        self.bounds = bounds_for_run(run, cluster)
-        components = self.env.n_action_components
-        self.schemas = {"batch": batch_schema(self.obs_shape, components,
-                                              self.bounds.decode_limits(self.obs_shape, components)),
-                        "batch_repeat": batch_repeat_schema()}
         held = cluster.learner_held_batches
         if held is None:
             held = min(self.algo.b_M + cluster.batch_prefetch + 2, MAX_HELD_BATCHES) if self.algo.use_rer else 0
-        self.held = HeldBatches(held)
+        self.batches = ReplayClient(self.context, cluster, self.keys, self.peer, run, bounds_for_run(run, cluster),
+                                    HeldBatches(held), lambda: self.learner.weight_version, metrics)
         self.warnings = RateLimitedLogger(log, interval_s=10.0)
         self.last_checkpoint_update = self.learner.updates
         self._metrics(metrics)
@@ -143,7 +100,6 @@ class LearnerService:
         self.m_lag = metrics.create(catalogue.POLICY_LAG)
         self.m_published = metrics.create(catalogue.WEIGHTS_PUBLISHED)
         self.m_version = metrics.create(catalogue.LEARNER_WEIGHT_VERSION)
-        self.m_batches = metrics.create(catalogue.LEARNER_BATCHES_RECEIVED)
         self.m_wait = metrics.create(catalogue.LEARNER_WAIT_SECONDS)
         self.m_update_s = metrics.create(catalogue.LEARNER_UPDATE_SECONDS)
         self.m_checkpoints = metrics.create(catalogue.LEARNER_CHECKPOINTS)
@@ -178,71 +134,6 @@ class LearnerService:
         elif self.republish.due():
             self._publish(*self.latest)
 
-    # -- the batch channel (Lazy Pirate: a silent replay gets a fresh socket and fresh requests) -------
-    def _open_dealer(self) -> None:
-        if self.dealer is not None:
-            self.dealer.close(linger=0)
-        sockets = with_frame_cap(self.cluster.sockets, self.bounds.frame_bytes(self.obs_shape))
-        self.dealer = make_socket(self.context, zmq.DEALER, sockets, connect=self.cluster.batches, security=self.keys)
-        for _ in range(self.cluster.batch_prefetch):
-            self._request_batch()
-
-    def _request_batch(self) -> None:
-        assert self.dealer is not None
-        meta = {"batch_size": self.algo.batch_size, "held": self.held.ids()}
-        frames = self.peer.encode("batch_request", {}, meta)
-        send_message(self.dealer, frames, zmq.NOBLOCK)
-
-    def _receive_batch(self, timeout_ms: int) -> tuple[TrajectoryBatch, bool] | None:
-        """The next batch and whether this is its first use (only a first use feeds the return
-        normaliser: a batch the RER replays b_K times counts once), or None."""
-        assert self.dealer is not None
-        frames = recv_message(self.dealer, timeout_ms, copy=False)
-        if frames is None:
-            return None
-        try:
-            return self._take_batch(frames)
-        finally:
-            self._request_batch()  # keep the credit: one request out for every batch taken (listing it if held)
-
-    def _take_batch(self, frames: list) -> tuple[TrajectoryBatch, bool] | None:
-        message = self.peer.decode(frames, self.schemas, "a batch")
-        if message is None:
-            return None
-        try:
-            batch_id = message.meta.get("batch_id")  # required in a batch_repeat, optional in a batch
-            self.bounds.check_actor_id(message.meta.get("actor_id"))  # a label: from a bounded set
-            if message.kind == "batch_repeat":
-                batch = self.held.get(message.sender, message.meta["batch_id"])  # an int: its schema requires it
-                if batch is None:  # evicted here since the request listed it; the use is lost
-                    raise ProtocolError("unknown_batch", f"batch_repeat of batch {batch_id}, "
-                                                         "which this learner no longer holds")
-                if message.arrays["uses"].shape != batch.weight_version.shape:
-                    raise ProtocolError("shape", f"batch_repeat of batch {batch_id} with "
-                                                 f"{message.arrays['uses'].shape[0]} sequences, it has "
-                                                 f"{batch.n_sequences}")
-            else:
-                # the arrays are read-only views of the frames: the observations (all but a few kB of
-                # the batch) stay so, Learner.update only reads them; the small arrays are copied
-                arrays = {k: v if k == "obs" else np.array(v) for k, v in message.arrays.items() if k != "uses"}
-                batch = TrajectoryBatch.from_arrays(arrays)
-                self.bounds.check_shape(batch)  # first: what follows costs time per transition
-                batch.validate(self.obs_shape, self.env.n_action_components, self.action_dims,
-                               check_finite=False)  # decode checked it against the schema
-                self.bounds.check(batch, message.meta.get("actor_id"), self.learner.weight_version)
-                if isinstance(batch_id, int) and not isinstance(batch_id, bool):
-                    self.held.keep(message.sender, batch_id, batch)
-        except ProtocolError as exc:
-            self.peer.reject(exc.reason, "a batch", exc.detail)
-            return None
-        except ValueError as exc:
-            self.peer.reject("invalid", "a batch", str(exc))
-            return None
-        self.m_batches.labels(actor=str(message.meta["actor_id"])).inc()
-        uses = message.arrays.get("uses")  # optional in a batch: a batch without it is fresh
-        first_use = message.kind == "batch" and (uses is None or int(uses.max(initial=1)) <= 1)
-        return batch, first_use
-
     # -- the loop -------------------------------------------------------------------------------------
     def run(self, stop) -> None:  # noqa: ANN001 - StopSignal or threading.Event
         self._publish(*self.latest)
@@ -256,23 +147,22 @@ class LearnerService:
         finally:
             self.checkpoint()
             self.pub.close(linger=0)
-            if self.dealer is not None:
-                self.dealer.close(linger=0)
+            self.batches.close()
             self.peer.close()  # after the server socket its authenticator guards
 
     def _run_from_replay(self, stop) -> None:  # noqa: ANN001
-        self._open_dealer()
+        self.batches.open()
         heartbeat = Heartbeat.from_config(self.cluster.sockets)
         window_started, window_transitions = time.perf_counter(), 0
         while not stop.is_set():
             waited = time.perf_counter()
-            received = self._receive_batch(timeout_ms=100)
+            received = self.batches.receive(timeout_ms=100)
             self.m_wait.inc(time.perf_counter() - waited)
             if received is None:
                 if heartbeat.expired():
                     log.warning("no batch for %.0f s: reconnecting to the replay at %s",
                                 heartbeat.interval_s * heartbeat.max_liveness, self.cluster.batches)
-                    self._open_dealer()
+                    self.batches.open()
                     heartbeat.beat()
                 self._publish_if_due()
                 continue
