@@ -112,17 +112,17 @@ class BatchedDisasterSim:
 
     @property
     def n_uvs(self) -> int:
-        return self._core.n_uvs
+        return self.env_spec.n_uvs
 
     @property
     def action_dims(self) -> tuple[int, int, int]:
         """(n_polar, n_azimuth, n_distance): the choices of one UV."""
-        return self.params.n_polar, self.params.n_azimuth, self.params.n_distance
+        return self.env_spec.action_dims
 
     @property
     def obs_shape(self) -> tuple[int, int, int, int]:
         """Shape of one env's observation, (2, Z, X, Y)."""
-        return self._core.observation.shape
+        return self.env_spec.obs_shape
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Every env back to its start state; returns the first observations (N, 2, Z, X, Y)."""

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 
 from disastervc.common.algos.config import AlgoConfig, make_algo_config
-from disastervc.common.config.loader import ConfigError, build_dataclass, load_config_file
+from disastervc.common.config.loader import ConfigError, load_config_file
 from disastervc.common.sim.params import SimParams
 from disastervc.common.training.config import TrainConfig
 
@@ -101,7 +101,7 @@ def check_algo_values(algo: str, overrides: dict[str, Any], source: str) -> None
         hint = f"did you mean {close[0]}? " if close else ""
         raise ConfigError(f"{source} {name}: no such algorithm setting; {hint}known: {', '.join(known)}")
     try:
-        build_dataclass(AlgoConfig, {**make_algo_config(algo).to_dict(), **overrides}, where="algo")
+        make_algo_config(algo, **overrides)
     except ConfigError as exc:
         raise ConfigError(f"{source}: {exc}") from None
 
