@@ -77,10 +77,10 @@ def test_a_flooding_actor_cannot_starve_a_normal_one(tmp_path: Path):
         outstanding, seq = 0, 0
         deadline = time.monotonic() + 90
         while len(served) < 3 * WINDOW + 16 and time.monotonic() < deadline:
-            for sock, actor in senders:
-                seq += 1
+            for connection, (sock, actor) in enumerate(senders):
+                seq += 1  # one sender name per connection, as each process has its own (Peer's SequenceGuard)
                 send_message(sock, encode("trajectory", payloads[actor], {"actor_id": actor, "episodes": []}, seq,
-                                          f"actor{actor}"), zmq.NOBLOCK)
+                                          f"actor{actor}/{connection}"), zmq.NOBLOCK)
             while outstanding < 4:  # as a learner does, within the replay's cap of outstanding requests
                 seq += 1
                 assert send_message(learner, encode("batch_request", {}, {"batch_size": STEPS}, seq, "learner"))
