@@ -112,3 +112,39 @@ def test_the_makefile_run_recipe_works_twice_in_a_row(tmp_path: Path):
     assert max(e.step for e in accumulator.Scalars("learner/total_loss")) > summary["updates"]  # not updates
     assert [e.step for e in accumulator.Scalars("eval/zeta")] == [summary["env_steps"]]
     assert accumulator.Scalars("eval/zeta")[0].value == pytest.approx(summary["zeta"])
+
+
+def test_a_resumed_run_counts_its_earlier_env_steps_toward_the_budget(tmp_path: Path):
+    run_dir = tmp_path / "run"
+    command = [sys.executable, "-m", "disastervc.services.coordinator", "up", "--scene", "tiny", "--algo", "impala",
+               "--run-dir", str(run_dir), "--eval-episodes", "0", "--quiet", "--param", "T=40"]
+    first = subprocess.run([*command, "--total-env-steps", "1200"], capture_output=True, text=True, timeout=180)
+    assert first.returncode == 0, first.stderr[-3000:]
+    before = json.loads((run_dir / "summary.json").read_text())
+    lines_before = (run_dir / "timeline.jsonl").read_text().splitlines()
+    second = subprocess.run([*command, "--total-env-steps", "2400", "--resume"], capture_output=True, text=True,
+                            timeout=180)
+    assert second.returncode == 0, second.stderr[-3000:]
+    after = json.loads((run_dir / "summary.json").read_text())
+    assert after["earlier_starts"]["env_steps"] == before["env_steps"] >= 1200
+    # the second start made about the difference, not another 2400 (one scrape and a stop of slack)
+    assert 2400 <= after["env_steps"] < before["env_steps"] + 2400
+    assert after["episodes"] > before["episodes"] and after["wall_s"] > before["wall_s"]
+    assert after["updates"] > before["updates"]
+    # the timeline keeps the first start's lines and goes on from them
+    timeline = (run_dir / "timeline.jsonl").read_text().splitlines()
+    assert timeline[:len(lines_before)] == lines_before and len(timeline) > len(lines_before)
+    steps = [json.loads(line)["env_steps"] for line in timeline]
+    assert steps == sorted(steps) and steps[-1] >= 2400
+
+
+def test_earlier_progress_reads_the_furthest_record_and_survives_a_cut_file(tmp_path: Path):
+    from disastervc.services.coordinator.cluster import TIMELINE_FILE, EarlierProgress
+
+    assert EarlierProgress.of(tmp_path) == EarlierProgress()
+    (tmp_path / "summary.json").write_text(json.dumps({"env_steps": 900, "episodes": 9, "wall_s": 30.0}))
+    (tmp_path / TIMELINE_FILE).write_text('{"env_steps": 800, "episodes": 8, "wall_s": 29.0}\n'
+                                          '{"env_steps": 1500, "episodes": 15, "wall_s": 50.5}\n')
+    assert EarlierProgress.of(tmp_path) == EarlierProgress(1500, 15, 50.5)  # a start crashed after the summary
+    (tmp_path / TIMELINE_FILE).write_text('{"env_steps": 800}\n{"env_ste')  # cut short by a kill
+    assert EarlierProgress.of(tmp_path) == EarlierProgress(900, 9, 30.0)

@@ -52,6 +52,38 @@ TIMELINE_FILE = "timeline.jsonl"
 """RUN_DIR file of one line per scrape (see ``ClusterRun._write_timeline``)."""
 
 
+@dataclass(frozen=True)
+class EarlierProgress:
+    """What the earlier starts of a resumed run did: its env steps, episodes and wall time count toward
+    the budget, the progress bar, the timeline and summary.json (zero for a new run)."""
+
+    env_steps: int = 0
+    episodes: int = 0
+    wall_s: float = 0.0
+
+    @classmethod
+    def of(cls, run_dir: Path) -> EarlierProgress:
+        """The furthest that RUN_DIR's summary.json and the last line of its timeline.jsonl record (a start
+        that crashed leaves its timeline but no new summary; one that ended leaves both)."""
+        records: list[dict[str, Any]] = []
+        for path, read in ((run_dir / "summary.json", lambda text: [text]),
+                           (run_dir / TIMELINE_FILE, lambda text: text.splitlines()[-1:])):
+            try:
+                lines = read(path.read_text())
+                records += [json.loads(line) for line in lines if line.strip()]
+            except (OSError, ValueError) as exc:  # no file, or one cut short: what the others say stands
+                if path.exists():
+                    log.warning("resume: %s unreadable (%s): the run's earlier progress is counted without it",
+                                path, exc)
+        records = [r for r in records if isinstance(r, dict)]
+
+        def furthest(key: str) -> float:
+            values = [r[key] for r in records if isinstance(r.get(key), (int, float))]
+            return max(values, default=0)
+
+        return cls(int(furthest("env_steps")), int(furthest("episodes")), float(furthest("wall_s")))
+
+
 _HANDED_OUT: set[int] = set()
 
 
@@ -155,6 +187,7 @@ class ClusterRun:
                 log.info("the hosts run %d actors (train.actors = %d is not used)", actors, train.actors)
             self.train = replace(self.train, actors=max(actors, 1))
         self.run_spec = ResolvedRun.resolve(self.train, scene)
+        self.earlier = EarlierProgress.of(self.run_dir) if train.resume else EarlierProgress()
 
     def plan(self) -> list[ProcessSpec]:
         if self.cluster.hosts:
@@ -245,9 +278,14 @@ class ClusterRun:
         returned) or env steps that stopped moving (``STALLED`` is returned)."""
         started = time.perf_counter()
         watchdog = StallWatchdog(self.cluster.stall_timeout_s)
-        with Progress(self.train.total_env_steps, enabled=self.show_progress) as progress, \
-                (self.run_dir / TIMELINE_FILE).open("w") as timeline, \
-                ClusterCurves(self.run_dir / "tb") as curves:  # timeline.jsonl: this run's, as summary.json
+        earlier = self.earlier
+        if earlier.env_steps:
+            log.info("resumed run: %d env steps, %d episodes and %.0f s of earlier starts count toward the budget "
+                     "of %d", earlier.env_steps, earlier.episodes, earlier.wall_s, self.train.total_env_steps)
+        # timeline.jsonl: the whole run's, as summary.json (a resumed run appends to it)
+        with Progress(self.train.total_env_steps, initial=earlier.env_steps, enabled=self.show_progress) as progress, \
+                (self.run_dir / TIMELINE_FILE).open("a" if self.train.resume else "w") as timeline, \
+                ClusterCurves(self.run_dir / "tb") as curves:
             while not stop.wait(self.cluster.scrape_interval_s):
                 failed = supervisor.poll()
                 if failed:
@@ -263,13 +301,13 @@ class ClusterRun:
                         if report is not None:
                             reports[spec.name] = report
                 self._write_timeline(timeline, time.perf_counter() - started, reports)
-                env_steps = self.view.count(catalogue.ENV_STEPS.name)
+                env_steps = earlier.env_steps + self.view.count(catalogue.ENV_STEPS.name)
                 curves.add(env_steps, reports, self.last_metrics_text.get("learner"))
                 self.training_episodes = curves.recent_means()
                 self.m_env_steps.set(env_steps)
                 self.m_running.set(supervisor.running())
                 progress.update(env_steps, self.view.count(catalogue.LEARNER_UPDATES.name),
-                                self.view.count(catalogue.EPISODES.name), self.view.latest_episode)
+                                earlier.episodes + self.view.count(catalogue.EPISODES.name), self.view.latest_episode)
                 if env_steps >= self.train.total_env_steps:
                     log.info("env-step budget reached (%d)", env_steps)
                     return []
@@ -281,12 +319,14 @@ class ClusterRun:
 
     def _write_timeline(self, timeline: TextIO, wall_s: float, reports: dict[str, dict[str, float]]) -> None:
         """One JSON line per scrape: the run's counters and the episodes finished since the last one
-        (each process's newest; the curves of ``timeline.jsonl`` that a cluster run is read by)."""
-        view = self.view
-        line = {"wall_s": round(wall_s, 2), "env_steps": view.count(catalogue.ENV_STEPS.name),
+        (each process's newest; the curves of ``timeline.jsonl`` that a cluster run is read by). Wall time, env
+        steps and episodes are the whole run's: a resumed run's go on from its earlier starts'."""
+        view, earlier = self.view, self.earlier
+        line = {"wall_s": round(earlier.wall_s + wall_s, 2),
+                "env_steps": earlier.env_steps + view.count(catalogue.ENV_STEPS.name),
                 "updates": view.count(catalogue.LEARNER_UPDATES.name),
                 "transitions": view.count(catalogue.LEARNER_TRANSITIONS.name),
-                "episodes": view.count(catalogue.EPISODES.name), "episode_reports": reports}
+                "episodes": earlier.episodes + view.count(catalogue.EPISODES.name), "episode_reports": reports}
         timeline.write(json.dumps(line) + "\n")
         timeline.flush()
 
@@ -312,10 +352,12 @@ class ClusterRun:
     def _summary(self, supervisor: Supervisor, wall_s: float, failed: list[str]) -> dict[str, Any]:
         self._fold_final_metrics(supervisor)
         view = self.view
+        earlier = self.earlier
         summary: dict[str, Any] = {
             "algo": self.train.algo, "scene": self.train.scene, "run_dir": str(self.run_dir),
-            "env_steps": view.count(catalogue.ENV_STEPS.name), "episodes": view.count(catalogue.EPISODES.name),
-            "updates": 0, "weight_version": view.weight_version, "wall_s": round(wall_s, 1),
+            "env_steps": earlier.env_steps + view.count(catalogue.ENV_STEPS.name),
+            "episodes": earlier.episodes + view.count(catalogue.EPISODES.name),
+            "updates": 0, "weight_version": view.weight_version, "wall_s": round(earlier.wall_s + wall_s, 1),
             **view.transport(), "messages_rejected": view.count(catalogue.MESSAGES_REJECTED.name),
             "replay_batches_dropped": view.count(catalogue.REPLAY_BATCHES_DROPPED.name),
             "replay_batches_served": view.count(catalogue.REPLAY_BATCHES_SERVED.name),
@@ -324,6 +366,9 @@ class ClusterRun:
             "last_training_episode": view.latest_episode, "checkpoint": None, "evaluation": {},
             "evaluation_greedy": {},
         }
+        if self.train.resume:  # what the earlier starts did (counted in env_steps, episodes and wall_s)
+            summary["earlier_starts"] = {"env_steps": earlier.env_steps, "episodes": earlier.episodes,
+                                         "wall_s": round(earlier.wall_s, 1)}
         summary["processes"] = self._process_report(supervisor)
         if self.cluster.hosts:
             # the learner's checkpoints are on its host: without a shared run directory the final
