@@ -1,12 +1,14 @@
 """What an experiment costs, estimated before it runs: the ETA's weights and each preset's budget statement.
 
-Nothing here is measured at run time. The per-env-step costs below were measured once with the serial
-trainer on this project's 2-core machine, otherwise idle (city-earthquake, T = 400, U = 2, one actor of
-10 envs, 1.5k-4.5k-step runs, section 4.2's 3D CNN). They are an estimate for any other architecture,
-scene or load: the ``ego`` network (the default since) was sized to cost about the same per
-transition, and a CPU shared with other work is slower. Two assumptions on top, both stated in every
-report: a run's training and evaluation cost grows in proportion to U / 2 (the simulator and the
-per-UV policy both scale with the UVs), and runs go one after another (``--jobs 1``) on both cores.
+Nothing here is measured at run time. The per-env-step costs below were measured on 2026-12-15 (commit
+``facc7cf``) with the serial trainer on this project's 2-core machine, otherwise idle: city-earthquake,
+T = 400, U = 2, two rollout workers of the preset's envs, the default ``ego`` network, two torch threads,
+the rate between a 2k- and a 10k-step run of each (``tools/step_costs.py`` repeats it). Two runs at
+once with one thread each (``--jobs 2``) made about 1.1 x the env steps of one run with two threads, so
+an estimate at ``--jobs 1`` is an upper bound for ``--jobs 2``. Assumptions on top, stated in every
+report: a run's training and evaluation cost grows in proportion to U / 2 (the simulator and the per-UV
+policy both scale with the UVs), drl-disastervc's training cost in proportion to b_K / 3 (each batch is
+trained on b_K times; the measurement is at b_K = 3), and a CPU shared with other work is slower.
 """
 
 from __future__ import annotations
@@ -17,15 +19,16 @@ from dataclasses import dataclass
 from disastervc.common.experiments.plans import RunSpec
 from disastervc.common.experiments.presets import Preset
 
-SECONDS_PER_STEP = {"impact": 1 / 930, "ca2c": 1 / 1650, "impala": 1 / 1800}
+SECONDS_PER_STEP = {"impact": 1 / 750, "ca2c": 1 / 1530, "impala": 1 / 1600}
 """Serial-trainer seconds per env step of the baselines (measured, see the module docstring)."""
-DRL_SECONDS_PER_STEP = {(True, True): 1 / 100, (False, True): 1 / 400, (True, False): 1 / 570,
-                        (False, False): 1 / 900}
-"""drl-disastervc keyed by (use_pc, use_mhra): pixel control dominates."""
-PLANNER_SECONDS_PER_SLOT = 0.002
-"""One evaluation slot of a planner (the simulator step and the planner's own move)."""
-LEARNED_EVAL_FACTOR = 4.0
-"""A learned policy's evaluation slot costs this many planner slots (one forward pass per slot)."""
+DRL_SECONDS_PER_STEP = {(True, True): 1 / 364, (False, True): 1 / 435, (True, False): 1 / 445,
+                        (False, False): 1 / 630}
+"""drl-disastervc keyed by (use_pc, use_mhra), at b_K = 3 (measured)."""
+MEASURED_B_K = 3
+EVAL_SECONDS_PER_SLOT = {"sp-ga": 1.15e-3, "random": 8e-5}
+"""One evaluation slot (all UVs' moves and the simulator step) of a planner, measured over 20 episodes."""
+LEARNED_EVAL_SECONDS_PER_SLOT = 3e-4
+"""One slot of a learned policy's evaluation (episodes batched, one forward pass for all), measured."""
 SETUP_S = 2.0
 """Building the envs and the models of a training run."""
 TWO_HOURS_S = 7200.0
@@ -42,7 +45,7 @@ def training_s_per_step(spec: RunSpec) -> float:
         return 0.0
     if spec.algo == "drl-disastervc":
         key = (bool(spec.algo_overrides.get("use_pc", True)), bool(spec.algo_overrides.get("use_mhra", True)))
-        per_step = DRL_SECONDS_PER_STEP[key]
+        per_step = DRL_SECONDS_PER_STEP[key] * float(spec.algo_overrides.get("b_K", MEASURED_B_K)) / MEASURED_B_K
     else:
         per_step = SECONDS_PER_STEP[spec.algo]
     return per_step * _uv_factor(spec)
@@ -50,10 +53,10 @@ def training_s_per_step(spec: RunSpec) -> float:
 
 def evaluation_s(spec: RunSpec, preset: Preset) -> float:
     """Estimated seconds of every evaluation of one trained policy (each mode) or of a planner (once)."""
-    slots = preset.eval_episodes * (preset.T or 400) * PLANNER_SECONDS_PER_SLOT * _uv_factor(spec)
+    slots = preset.eval_episodes * (preset.T or 400) * _uv_factor(spec)
     if not spec.learned:
-        return slots
-    return slots * LEARNED_EVAL_FACTOR * len(preset.eval_modes)
+        return slots * EVAL_SECONDS_PER_SLOT[spec.algo]
+    return slots * LEARNED_EVAL_SECONDS_PER_SLOT * len(preset.eval_modes)
 
 
 def run_cost_s(spec: RunSpec, preset: Preset) -> float:

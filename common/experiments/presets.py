@@ -188,49 +188,46 @@ b_K in {1, 3}), two seeds; no setting equals one of the paper's, so the report l
 beside "not run at this preset" and every claim is "not resolved"."""
 
 CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
-    ("main", (("env_steps", 80_000), ("seeds", 3), ("budget_note",
-        "3 seeds of the four learned rows and 50 episodes per mode (issue 13's protocol) leave about 80k env "
-        "steps per run inside 2 hours; evaluation is about half of it (26 evaluations of 50 episodes)."))),
-    ("ablation", (("env_steps", 70_000), ("seeds", 3), ("budget_note",
-        "3 seeds of the four variants at 50 episodes per mode; the full model's pixel control is the dearest "
-        "step (1/100 s), so 70k env steps per run."))),
-    ("heads-bk", (("env_steps", 80_000), ("heads_grid", (1, 4, 16)), ("bk_grid", (1, 2, 3, 4)),
+    ("main", (("env_steps", 250_000), ("seeds", 3), ("budget_note",
+        "3 seeds of the four learned rows and 50 episodes per mode (issue 13's protocol) at 250k env steps per "
+        "run: where the full model's city-earthquake curves have passed zeta 0.85 (docs/results/learning.md, "
+        "round 3), with room under 2 hours for a machine that is not idle."))),
+    ("ablation", (("env_steps", 240_000), ("seeds", 3), ("budget_note",
+        "3 seeds of the four variants at 50 episodes per mode; the four variants together cost about 8.9 ms a "
+        "step, so 240k env steps per run fit 2 hours."))),
+    ("heads-bk", (("env_steps", 350_000), ("heads_grid", (1, 4, 16)), ("bk_grid", (1, 2, 3, 4)),
                   ("heads_bk_design", "cross"), ("budget_note",
-        "the full model at every cell costs 1/100 s a step, so not the 20-cell grid: the cross through the "
-        "paper's best cell, H in {1, 4, 16} at b_K = 3 and b_K in {1, 2, 3, 4} at H = 4 (6 cells, the ones the "
-        "claims \"H = 4 best\" and \"xi peaks at b_K = 3\" read), 1 seed each (intervals over episodes only), "
-        "80k env steps per cell."))),
-    ("pois", (("env_steps", 80_000), ("poi_grid", (175, 325, 475)), ("budget_note",
+        "the full model at every cell (about 2.7 ms a step at b_K = 3, in proportion to b_K), so not the 20-cell "
+        "grid: the cross through the paper's best cell, H in {1, 4, 16} at b_K = 3 and b_K in {1, 2, 3, 4} at "
+        "H = 4 (6 cells, the ones the claims \"H = 4 best\" and \"xi peaks at b_K = 3\" read), 1 seed each "
+        "(intervals over episodes only), 350k env steps per cell."))),
+    ("pois", (("env_steps", 350_000), ("poi_grid", (175, 325, 475)), ("budget_note",
         "3 values of P (175 to 475, the claims' P = 475 included) x 6 algorithms at 50 episodes per mode fit "
-        "2 hours with 1 seed (intervals over episodes only) and 80k env steps per run."))),
-    ("uvs", (("env_steps", 40_000), ("uv_grid", (2, 6, 10)), ("eval_episodes", 10), ("budget_note",
+        "2 hours with 1 seed (intervals over episodes only) and 350k env steps per run."))),
+    ("uvs", (("env_steps", 120_000), ("uv_grid", (2, 6, 10)), ("budget_note",
         "cost grows with U (assumed in proportion to U / 2), so U in {2, 6, 10} (the claims are at U = 6 and "
-        "10; 4 and 25 do not fit), 1 seed, 10 evaluation episodes per mode (50 would be 3.4 hours of "
-        "evaluation alone) and 40k env steps per run."))),
-    ("snr", (("env_steps", 80_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
+        "10; 4 and 25 do not fit), 1 seed (intervals over episodes only) and 120k env steps per run."))),
+    ("snr", (("env_steps", 350_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
         "3 values of snr0 (13, 15, 17 dB; the serviced radius follows) x 6 algorithms at 50 episodes per mode "
-        "fit 2 hours with 1 seed (intervals over episodes only) and 80k env steps per run."))),
+        "fit 2 hours with 1 seed (intervals over episodes only) and 350k env steps per run."))),
 )
 """The ``cpu`` preset's budget per experiment, sized with :mod:`~disastervc.common.experiments.budget`'s
-per-step costs to at most ~2 hours each on 2 cores (an estimate, printed in each report; the CPU these
-were sized on was shared, so nothing was timed for them). ``tests/test_experiments.py`` recomputes every
-estimate and holds it under 2 hours."""
+per-step costs (measured on 2 idle cores, the default ``ego`` network) to at most ~2 hours each.
+``tests/test_experiments.py`` recomputes every estimate and holds it under 2 hours."""
 
 CPU = Preset(
     name="cpu",
-    description="2-core CPU: each experiment at most ~2 hours (estimated) on city-earthquake or generated "
-                "cities (T = 400), 50 evaluation episodes per mode",
-    env_steps=80_000, eval_episodes=50, scene="city-earthquake", city=CityShape(),
+    description="2-core CPU: each experiment at most ~2 hours (estimated from measured step costs) on "
+                "city-earthquake or generated cities (T = 400), 50 evaluation episodes per mode",
+    env_steps=250_000, eval_episodes=50, scene="city-earthquake", city=CityShape(),
     poi_grid=(175, 325, 475), uv_grid=(2, 6, 10), snr_grid_db=(13.0, 15.0, 17.0),
-    heads_grid=(1, 4, 16), bk_grid=(1, 2, 3, 4), show_train_progress=True, per_experiment=CPU_EXPERIMENTS,
+    heads_grid=(1, 4, 16), bk_grid=(1, 2, 3, 4), actors=2, show_train_progress=True, per_experiment=CPU_EXPERIMENTS,
 )
-"""Per experiment (``CPU_EXPERIMENTS``, estimated with common/experiments/budget.py on 2 idle cores, runs
-one after another): main 80k env steps x 3 seeds, ~1.9 h (1.1 h of it evaluation: 26 evaluations of 50
-episodes); ablation 70k x 3 seeds, ~2.0 h; heads-bk 6 cells of the cross through H = 4, b_K = 3, 80k x 1
-seed, ~1.9 h; pois and snr 3 settings x 6 algorithms, 80k x 1 seed, ~2.0 h each; uvs U in {2, 6, 10}, 40k x
-1 seed, 10 episodes, ~1.9 h. The per-step costs were measured on the paper's 3D CNN in December 2026; the
-``ego`` network was sized to a similar per-transition cost but was not timed here, so each figure is an
-estimate and the report says so."""
+"""Per experiment (``CPU_EXPERIMENTS``, estimated with common/experiments/budget.py, runs one after another;
+``--dry-run`` prints each estimate): main 250k env steps x 3 seeds; ablation 240k x 3 seeds; heads-bk 6 cells
+of the cross through H = 4, b_K = 3, 350k x 1 seed; pois and snr 3 settings x 6 algorithms, 350k x 1 seed;
+uvs U in {2, 6, 10}, 120k x 1 seed. Two rollout workers per training run, as every run of
+docs/results/learning.md."""
 
 PAPER = Preset(
     name="paper",
