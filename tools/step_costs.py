@@ -15,6 +15,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -24,19 +25,21 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.learned_policies import register_learned_policies
 from disastervc.common.training.serial import SerialTrainer
 
-ROWS = (("drl-disastervc", "full", {}), ("drl-disastervc", "w/o PC", {"use_pc": False}),
-        ("drl-disastervc", "w/o MHRA", {"use_mhra": False}),
-        ("drl-disastervc", "w/o PC, MHRA", {"use_pc": False, "use_mhra": False}),
-        ("impala", "impala", {}), ("impact", "impact", {}), ("ca2c", "ca2c", {}))
+ROWS: tuple[tuple[str, str, dict[str, Any]], ...] = (
+    ("drl-disastervc", "full", {}), ("drl-disastervc", "w/o PC", {"use_pc": False}),
+    ("drl-disastervc", "w/o MHRA", {"use_mhra": False}),
+    ("drl-disastervc", "w/o PC, MHRA", {"use_pc": False, "use_mhra": False}),
+    ("impala", "impala", {}), ("impact", "impact", {}), ("ca2c", "ca2c", {}))
+"""(algorithm, label, AlgoConfig overrides) of every learned row of section 6's experiments."""
 
 
-def assumed_s_per_step(algo: str, overrides: dict) -> float:
+def assumed_s_per_step(algo: str, overrides: dict[str, Any]) -> float:
     if algo == "drl-disastervc":
         return budget.DRL_SECONDS_PER_STEP[(overrides.get("use_pc", True), overrides.get("use_mhra", True))]
     return budget.SECONDS_PER_STEP[algo]
 
 
-def train(algo: str, overrides: dict, scene: str, steps: int, run_dir: Path) -> float:
+def train(algo: str, overrides: dict[str, Any], scene: str, steps: int, run_dir: Path) -> float:
     config = TrainConfig(algo=algo, scene=scene, total_env_steps=steps, run_dir=str(run_dir), seed=0, actors=2,
                          eval_episodes=0, checkpoint_every_updates=10**9, algo_overrides=overrides)
     started = time.perf_counter()
