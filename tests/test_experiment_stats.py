@@ -5,7 +5,6 @@ results.json's schema (old files refused with a message)."""
 from __future__ import annotations
 
 import json
-import shutil
 from pathlib import Path
 
 import numpy as np
@@ -270,15 +269,17 @@ def test_results_round_trip_through_json(tmp_path):
     assert {p.name for p in tmp_path.glob("*.png")} == {"metrics.png", "curves.png"}
 
 
-@pytest.mark.parametrize("folder", ["main-cpu", "ablation-cpu"])
-def test_old_results_are_refused_with_what_to_do(folder, tmp_path):
-    source = ROOT / "docs" / "results" / folder / "results.json"
-    with pytest.raises(ResultsSchemaError, match="schema 1 .* Re-run the experiment"):
-        load_results(source)
-    out = tmp_path / folder
+@pytest.mark.parametrize("experiment", ["main", "ablation"])
+def test_old_results_are_refused_with_what_to_do(experiment, tmp_path):
+    # a schema-1 results.json as the first dvc-experiment wrote it: no "schema" key, one seed, means
+    old = {"experiment": experiment, "preset": SMOKE.to_dict(), "command": f"dvc-experiment {experiment}",
+           "machine": {}, "started_utc": "2026-12-12T15:53:26+00:00", "wall_s": 1.0, "sweep_variable": None,
+           "runs": [{"label": "DRL-DisasterVC(3D)", "zeta": {"mean": 0.3, "std": 0.05}}]}
+    out = tmp_path / f"{experiment}-cpu"
     out.mkdir()
-    shutil.copy(source, out / "results.json")
-    experiment = folder.split("-")[0]
+    (out / "results.json").write_text(json.dumps(old))
+    with pytest.raises(ResultsSchemaError, match="schema 1 .* Re-run the experiment"):
+        load_results(out / "results.json")
     result = CliRunner().invoke(main, [experiment, "--report-only", "--out", str(out)])
     assert result.exit_code == 2 and "schema 1" in result.output and "Traceback" not in result.output
     assert not (out / "report.md").exists()
