@@ -122,13 +122,16 @@ def test_a_resumed_run_counts_its_earlier_env_steps_toward_the_budget(tmp_path: 
     assert first.returncode == 0, first.stderr[-3000:]
     before = json.loads((run_dir / "summary.json").read_text())
     lines_before = (run_dir / "timeline.jsonl").read_text().splitlines()
-    second = subprocess.run([*command, "--total-env-steps", "2400", "--resume"], capture_output=True, text=True,
+    budget = before["env_steps"] + 4000  # from what the first start made (a busy machine overshoots more)
+    second = subprocess.run([*command, "--total-env-steps", str(budget), "--resume"], capture_output=True, text=True,
                             timeout=180)
     assert second.returncode == 0, second.stderr[-3000:]
     after = json.loads((run_dir / "summary.json").read_text())
     assert after["earlier_starts"]["env_steps"] == before["env_steps"] >= 1200
-    # the second start made about the difference, not another 2400 (one scrape and a stop of slack)
-    assert 2400 <= after["env_steps"] < before["env_steps"] + 2400
+    this_start = sum(process.get("env_steps", 0) for process in after["processes"].values())
+    assert after["env_steps"] == before["env_steps"] + this_start >= budget
+    # the second start made about the rest of the budget, not the whole budget again
+    assert this_start < budget
     assert after["episodes"] > before["episodes"] and after["wall_s"] > before["wall_s"]
     assert after["updates"] > before["updates"]
     # the timeline keeps the first start's lines and goes on from them

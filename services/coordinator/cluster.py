@@ -32,7 +32,7 @@ from disastervc.common.training.progress import Progress
 from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.summary import evaluation_record
 from disastervc.common.wire.security import write_signing_key
-from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
+from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation, add_final_learner_stats
 from disastervc.services.coordinator.launch import (
     FINAL_METRICS_SUFFIX,
     check_remote_hosts,
@@ -271,6 +271,7 @@ class ClusterRun:
         summary["stopped_by"] = (stop.signal_name or "signal") if stop.is_set() else "failed" if failed else "budget"
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
         add_evaluation(self.run_dir / "tb", summary)
+        add_final_learner_stats(self.run_dir / "tb", int(summary["env_steps"]), self.last_metrics_text.get("learner"))
         return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
 
     def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
