@@ -7,6 +7,8 @@ from __future__ import annotations
 import json
 import re
 import struct
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -335,3 +337,16 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
         path = out / plot
         width, height = _png_size(path)
         assert width >= 800 and height >= 400 and path.stat().st_size > 20_000, plot
+
+
+def test_parallel_jobs_draw_the_trajectory_pictures_too(tmp_path):
+    # a fresh process, as dvc-experiment is: with --jobs 2 only the workers had registered the learned policies
+    out = tmp_path / "main"
+    command = Path(sys.executable).parent / "dvc-experiment"
+    result = subprocess.run([str(command), "main", "--preset", "smoke", "--out", str(out), "--jobs", "2",
+                             "--seeds", "1"], capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "trajectory pictures not drawn" not in result.stdout + result.stderr
+    drawn = json.loads((out / "results.json").read_text())["trajectories"]
+    assert len(drawn) == 2 and drawn[1]["algo"] == "sp-ga" and drawn[0]["algo"] != "sp-ga"
+    assert all((out / entry["path"]).is_file() for entry in drawn)

@@ -14,6 +14,7 @@ from disastervc.common.evaluation import evaluate, make_policy_factory
 from disastervc.common.experiments.results import ExperimentResult, ExperimentRun
 from disastervc.common.sim.core import METRIC_NAMES
 from disastervc.common.sim.scene import load_scene
+from disastervc.common.training.learned_policies import register_learned_policies
 
 FIGURE_EXPERIMENTS = ("main",)
 """The experiments that draw Figure 3's pictures."""
@@ -54,6 +55,7 @@ def draw_trajectories(result: ExperimentResult, out: Path, device: str = "cpu") 
     """Figure 3's pictures into ``out`` (main only); returns what results.json records of them."""
     if result.experiment not in FIGURE_EXPERIMENTS:
         return []
+    register_learned_policies()  # with --jobs > 1 only the worker processes had trained (and registered)
     runs = [run for run in (_best_learned(result), next((r for r in result.runs if r.spec.algo == "sp-ga"), None))
             if run is not None]
     return [_draw(run, result, out, device) for run in runs]
