@@ -21,6 +21,8 @@ import torch
 
 from disastervc.common.evaluation import evaluate, make_policy_factory
 from disastervc.common.experiments import budget
+from disastervc.common.experiments.plans import RunSpec
+from disastervc.common.experiments.presets import CPU
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.learned_policies import register_learned_policies
 from disastervc.common.training.serial import SerialTrainer
@@ -33,14 +35,14 @@ ROWS: tuple[tuple[str, str, dict[str, Any]], ...] = (
 """(algorithm, label, AlgoConfig overrides) of every learned row of section 6's experiments."""
 
 
-def assumed_s_per_step(algo: str, overrides: dict[str, Any]) -> float:
-    if algo == "drl-disastervc":
-        return budget.DRL_SECONDS_PER_STEP[(overrides.get("use_pc", True), overrides.get("use_mhra", True))]
-    return budget.SECONDS_PER_STEP[algo]
+def assumed_s_per_step(algo: str, overrides: dict[str, Any], scene: str) -> float:
+    """What budget.py estimates for this row at U = 2 (the estimate the experiments are sized by)."""
+    spec = RunSpec(experiment="main", label=algo, algo=algo, scene=scene, algo_overrides=dict(overrides))
+    return budget.training_s_per_step(spec)
 
 
 def train(algo: str, overrides: dict[str, Any], scene: str, steps: int, run_dir: Path) -> float:
-    config = TrainConfig(algo=algo, scene=scene, total_env_steps=steps, run_dir=str(run_dir), seed=0, actors=2,
+    config = TrainConfig(algo=algo, scene=scene, total_env_steps=steps, run_dir=str(run_dir), seed=0, actors=CPU.actors,
                          eval_episodes=0, checkpoint_every_updates=10**9, algo_overrides=overrides)
     started = time.perf_counter()
     SerialTrainer(config, show_progress=False).run()
@@ -62,12 +64,13 @@ def main() -> None:
     print("| row | measured s/step | steps/s | budget.py s/step | ratio |\n|---|---:|---:|---:|---:|")
     with tempfile.TemporaryDirectory() as folder:
         checkpoints: dict[str, Path] = {}
-        train(*ROWS[0][::2], args.scene, args.short, Path(folder) / "warm-up")  # imports, first allocations
+        first_algo, _, first_overrides = ROWS[0]
+        train(first_algo, first_overrides, args.scene, args.short, Path(folder) / "warm-up")  # imports, allocations
         for algo, label, overrides in ROWS:
             short = train(algo, overrides, args.scene, args.short, Path(folder) / f"{label}-short")
             long_dir = Path(folder) / f"{label}-long"
             long = train(algo, overrides, args.scene, args.long, long_dir)
-            assumed = assumed_s_per_step(algo, overrides)
+            assumed = assumed_s_per_step(algo, overrides, args.scene)
             if long <= short:
                 print(f"| {algo} {label} | not resolved: the longer run took no longer, raise --long | | "
                       f"{assumed:.2e} | |", flush=True)

@@ -32,7 +32,7 @@ from disastervc.common.training.progress import Progress
 from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.summary import evaluation_record
 from disastervc.common.wire.security import write_signing_key
-from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation, add_final_learner_stats
+from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.launch import (
     FINAL_METRICS_SUFFIX,
     check_remote_hosts,
@@ -261,20 +261,23 @@ class ClusterRun:
         started = time.perf_counter()
         failed: list[str] = []
         supervisor.start_all()
-        try:
-            failed = self._watch(supervisor, specs, stop)
-        finally:
-            supervisor.stop(STOP_ORDER, self.cluster.stop_timeout_s, drain_first=DRAIN_FIRST)
-            self.metrics.stop()
-        summary = self._summary(supervisor, time.perf_counter() - started, failed)
+        with ClusterCurves(self.run_dir / "tb") as curves:
+            try:
+                failed = self._watch(supervisor, specs, stop, curves)
+            finally:
+                supervisor.stop(STOP_ORDER, self.cluster.stop_timeout_s, drain_first=DRAIN_FIRST)
+                self.metrics.stop()
+            summary = self._summary(supervisor, time.perf_counter() - started, failed)
+            # the learner's statistics as it ended, where no scrape caught its last update (a short run)
+            curves.add(summary["env_steps"], {}, self.last_metrics_text.get("learner"))
         # the same field as dvc-train's summary: "budget", the signal's name, or "failed"
         summary["stopped_by"] = (stop.signal_name or "signal") if stop.is_set() else "failed" if failed else "budget"
         (self.run_dir / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
         add_evaluation(self.run_dir / "tb", summary)
-        add_final_learner_stats(self.run_dir / "tb", int(summary["env_steps"]), self.last_metrics_text.get("learner"))
         return RunResult(summary=summary, run_dir=self.run_dir, interrupted=stop.is_set())
 
-    def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop) -> list[str]:  # noqa: ANN001
+    def _watch(self, supervisor: Supervisor, specs: list[ProcessSpec], stop,  # noqa: ANN001
+               curves: ClusterCurves) -> list[str]:
         """Supervise until the env-step budget, a stop signal, a process out of restarts (its name is
         returned) or env steps that stopped moving (``STALLED`` is returned)."""
         started = time.perf_counter()
@@ -285,8 +288,7 @@ class ClusterRun:
                      "of %d", earlier.env_steps, earlier.episodes, earlier.wall_s, self.train.total_env_steps)
         # timeline.jsonl: the whole run's, as summary.json (a resumed run appends to it)
         with Progress(self.train.total_env_steps, initial=earlier.env_steps, enabled=self.show_progress) as progress, \
-                (self.run_dir / TIMELINE_FILE).open("a" if self.train.resume else "w") as timeline, \
-                ClusterCurves(self.run_dir / "tb") as curves:
+                (self.run_dir / TIMELINE_FILE).open("a" if self.train.resume else "w") as timeline:
             while not stop.wait(self.cluster.scrape_interval_s):
                 failed = supervisor.poll()
                 if failed:
@@ -302,13 +304,13 @@ class ClusterRun:
                         if report is not None:
                             reports[spec.name] = report
                 self._write_timeline(timeline, time.perf_counter() - started, reports)
-                env_steps = earlier.env_steps + self.view.count(catalogue.ENV_STEPS.name)
+                env_steps = self._env_steps()
                 curves.add(env_steps, reports, self.last_metrics_text.get("learner"))
                 self.training_episodes = curves.recent_means()
                 self.m_env_steps.set(env_steps)
                 self.m_running.set(supervisor.running())
                 progress.update(env_steps, self.view.count(catalogue.LEARNER_UPDATES.name),
-                                earlier.episodes + self.view.count(catalogue.EPISODES.name), self.view.latest_episode)
+                                self._episodes(), self.view.latest_episode)
                 if env_steps >= self.train.total_env_steps:
                     log.info("env-step budget reached (%d)", env_steps)
                     return []
@@ -318,16 +320,22 @@ class ClusterRun:
                     return [STALLED]
         return []
 
+    def _env_steps(self) -> int:
+        """The whole run's env steps: the earlier starts' and this start's actors'."""
+        return self.earlier.env_steps + self.view.count(catalogue.ENV_STEPS.name)
+
+    def _episodes(self) -> int:
+        return self.earlier.episodes + self.view.count(catalogue.EPISODES.name)
+
     def _write_timeline(self, timeline: TextIO, wall_s: float, reports: dict[str, dict[str, float]]) -> None:
         """One JSON line per scrape: the run's counters and the episodes finished since the last one
         (each process's newest; the curves of ``timeline.jsonl`` that a cluster run is read by). Wall time, env
         steps and episodes are the whole run's: a resumed run's go on from its earlier starts'."""
-        view, earlier = self.view, self.earlier
-        line = {"wall_s": round(earlier.wall_s + wall_s, 2),
-                "env_steps": earlier.env_steps + view.count(catalogue.ENV_STEPS.name),
+        view = self.view
+        line = {"wall_s": round(self.earlier.wall_s + wall_s, 2), "env_steps": self._env_steps(),
                 "updates": view.count(catalogue.LEARNER_UPDATES.name),
                 "transitions": view.count(catalogue.LEARNER_TRANSITIONS.name),
-                "episodes": earlier.episodes + view.count(catalogue.EPISODES.name), "episode_reports": reports}
+                "episodes": self._episodes(), "episode_reports": reports}
         timeline.write(json.dumps(line) + "\n")
         timeline.flush()
 
@@ -356,8 +364,7 @@ class ClusterRun:
         earlier = self.earlier
         summary: dict[str, Any] = {
             "algo": self.train.algo, "scene": self.train.scene, "run_dir": str(self.run_dir),
-            "env_steps": earlier.env_steps + view.count(catalogue.ENV_STEPS.name),
-            "episodes": earlier.episodes + view.count(catalogue.EPISODES.name),
+            "env_steps": self._env_steps(), "episodes": self._episodes(),
             "updates": 0, "weight_version": view.weight_version, "wall_s": round(earlier.wall_s + wall_s, 1),
             **view.transport(), "messages_rejected": view.count(catalogue.MESSAGES_REJECTED.name),
             "replay_batches_dropped": view.count(catalogue.REPLAY_BATCHES_DROPPED.name),

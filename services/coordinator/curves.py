@@ -84,11 +84,3 @@ def add_evaluation(tb_folder: Path, summary: dict[str, Any]) -> None:
             scalars.add_many("eval", evaluation, int(summary["env_steps"]))
             scalars.add_many("eval_greedy", greedy, int(summary["env_steps"]))
 
-
-def add_final_learner_stats(tb_folder: Path, env_steps: int, learner_metrics_text: str | None) -> None:
-    """The learner's statistics as it ended (its final metrics) at the run's last env step, so its curves
-    reach the end of the run even where no scrape caught an update (a short run on a busy machine)."""
-    _, stats = learner_stats(learner_metrics_text)
-    if stats:
-        with ScalarWriter(tb_folder) as scalars:
-            scalars.add_many("learner", stats, env_steps)
