@@ -278,7 +278,7 @@ def _trajectory_section(result: ExperimentResult, folder: Path) -> list[str]:
         return []
     lines = ["## Trajectories (as the paper's Figure 3)", "",
              "Evaluation episode 0 of the learned row with the highest mean xi (sampled actions; its best seed) "
-             "beside SP (GA)'s, drawn from the checkpoints when the experiment ran.", ""]
+             "beside SP (GA)'s, drawn from the training runs' checkpoints after the runs.", ""]
     for picture in result.trajectories:
         seed = f", training seed {picture['seed']}" if picture.get("seed") is not None else ""
         numbers = ", ".join(f"{name} {format_value(float(picture[name]), name)}"
