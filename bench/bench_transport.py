@@ -11,6 +11,10 @@
    chain of the same shape (PUSH -> a PULL/PUSH forwarding process -> PULL) moving the same bytes.
 3. Latency of the full model's weights (MHRA and PC, as the learner publishes them) PUB -> 2 SUB
    processes (one per actor of the main job), from publish to decoded (p50, p99).
+4. The cost of CURVE (what a cluster across hosts runs, ``[cluster] curve``): case 1's protocol path
+   with the PULL a CURVE server (its ZAP authenticator running, as the replay's) and the PUSH a CURVE
+   client with the actor's keys, against the same path in plaintext, both sizes, in the same
+   alternation. Reported as the ratio of encrypted to plaintext throughput (no target: a figure to know).
 
 Run: ``.venv/bin/python bench/bench_transport.py [--quick]``; writes bench/results_transport.json.
 """
@@ -25,6 +29,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,6 +42,7 @@ from disastervc.common.algos.config import make_algo_config
 from disastervc.common.models.network import build_model
 from disastervc.common.wire.protocol import decode, encode
 from disastervc.common.wire.schemas import batch_schema, trajectory_schema, weights_schema
+from disastervc.common.wire.security import CurveKeys, generate_keys, start_authenticator, stop_authenticator
 from disastervc.common.wire.sockets import SocketConfig, bound_endpoint, make_socket, recv_message, send_message
 from disastervc.services.coordinator.cluster import free_port
 
@@ -74,18 +80,25 @@ def _bare_socket(ctx: zmq.Context, zmq_type: int) -> zmq.Socket:
     return sock
 
 
-def _receiver(mode: str, n_sequences: int, n_messages: int, ports: Any, results: Any) -> None:
+def _receiver(mode: str, n_sequences: int, n_messages: int, ports: Any, results: Any,
+              keys_dir: str | None = None) -> None:
     ctx = zmq.Context()
-    if mode == "protocol":
+    authenticator = None
+    schema = trajectory_schema(OBS_SHAPE, N_ACTION_DIMS)
+    if mode == "curve":
+        assert keys_dir is not None
+        keys = CurveKeys.load(keys_dir, server=True)
+        authenticator = start_authenticator(ctx, keys)
+        sock = make_socket(ctx, zmq.PULL, CONFIG, bind="tcp://127.0.0.1:*", security=keys, role="trajectories")
+    elif mode == "protocol":
         sock = make_socket(ctx, zmq.PULL, CONFIG, bind="tcp://127.0.0.1:*")
-        schema = trajectory_schema(OBS_SHAPE, N_ACTION_DIMS)
     else:
         sock = _bare_socket(ctx, zmq.PULL)
         sock.bind("tcp://127.0.0.1:*")
     ports.put(bound_endpoint(sock))
 
     def receive() -> list[Any]:
-        if mode != "protocol":
+        if mode == "bare":
             return sock.recv_multipart(copy=False)
         frames = recv_message(sock, timeout_ms=30_000)
         assert frames is not None, "sender stalled"
@@ -94,6 +107,7 @@ def _receiver(mode: str, n_sequences: int, n_messages: int, ports: Any, results:
 
     results.put(_timed_receive(receive, n_messages))
     sock.close(linger=0)
+    stop_authenticator(authenticator)
     ctx.term()
 
 
@@ -110,12 +124,13 @@ def _timed_receive(receive: Callable[[], list[Any]], n_messages: int) -> tuple[f
     return time.perf_counter() - start, total_bytes
 
 
-def _sender(mode: str, n_sequences: int, n_messages: int, endpoint: str) -> None:
+def _sender(mode: str, n_sequences: int, n_messages: int, endpoint: str, keys_dir: str | None = None) -> None:
     ctx = zmq.Context()
     arrays = trajectory_arrays(n_sequences)
     meta = {"actor_id": 0, "episodes": [{"zeta": 0.5, "sigma": 0.7, "kappa": 0.4, "xi": 0.9}]}
-    if mode == "protocol":
-        sock = make_socket(ctx, zmq.PUSH, CONFIG, connect=endpoint)
+    if mode in ("protocol", "curve"):
+        keys = CurveKeys.load(keys_dir, client="actor") if mode == "curve" and keys_dir is not None else None
+        sock = make_socket(ctx, zmq.PUSH, CONFIG, connect=endpoint, security=keys)
         for seq in range(n_messages + 1):
             assert send_message(sock, encode("trajectory", arrays, meta, seq, "bench-actor"))
     else:
@@ -128,12 +143,17 @@ def _sender(mode: str, n_sequences: int, n_messages: int, endpoint: str) -> None
     ctx.term()
 
 
-def measure_throughput(mode: str, n_sequences: int, n_messages: int) -> dict[str, float]:
+def measure_throughput(mode: str, n_sequences: int, n_messages: int, keys_dir: str | None = None
+                       ) -> dict[str, float]:
+    """One PUSH -> PULL run between two spawned processes; ``mode`` is "bare", "protocol" or "curve"
+    (the protocol path encrypted, with keys from ``keys_dir``)."""
+    if mode == "curve" and keys_dir is None:
+        raise ValueError("mode 'curve' needs keys_dir (a folder made by generate_keys)")
     spawn = mp.get_context("spawn")
     ports, results = spawn.Queue(), spawn.Queue()
-    receiver = spawn.Process(target=_receiver, args=(mode, n_sequences, n_messages, ports, results))
+    receiver = spawn.Process(target=_receiver, args=(mode, n_sequences, n_messages, ports, results, keys_dir))
     receiver.start()
-    sender = spawn.Process(target=_sender, args=(mode, n_sequences, n_messages, ports.get(timeout=60)))
+    sender = spawn.Process(target=_sender, args=(mode, n_sequences, n_messages, ports.get(timeout=60), keys_dir))
     sender.start()
     elapsed_s, total_bytes = results.get(timeout=300)
     sender.join(timeout=60)
@@ -317,10 +337,32 @@ def run(quick: bool) -> dict[str, Any]:
                 runs[mode].append(measure(mode, n_sequences, n_messages))
         throughput.append(_summary_row(label, runs, n_messages, repeats))
     latency = measure_broadcast_latency(n_subscribers=2, n_versions=30 if quick else 200, interval_s=0.02)
-    return {"host": {"platform": platform.platform(), "cpus": mp.cpu_count(), "python": platform.python_version(),
+    return {"curve": measure_curve_cost(quick, repeats), "host": {"platform": platform.platform(), "cpus": mp.cpu_count(), "python": platform.python_version(),
                      "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(),
                      "load_average_1min_at_end": os.getloadavg()[0]},
             "target_ratio": TARGET_RATIO, "throughput": throughput, "weight_broadcast": latency}
+
+
+def measure_curve_cost(quick: bool, repeats: int) -> list[dict[str, Any]]:
+    """Case 4: the protocol path encrypted (CURVE, the ZAP authenticator running) against plaintext, both
+    sizes, alternating; keys made once in a private temporary folder."""
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dvc-bench-keys-") as keys_dir:
+        generate_keys(keys_dir)
+        for label, n_sequences, n_messages in (("10 sequences", 10, 10 if quick else 40),
+                                               ("1 sequence", 1, 40 if quick else 200)):
+            runs: dict[str, list[dict[str, float]]] = {"protocol": [], "curve": []}
+            for _ in range(repeats):
+                for mode in ("protocol", "curve"):
+                    runs[mode].append(measure_throughput(mode, n_sequences, n_messages, keys_dir))
+            row: dict[str, Any] = {"message": label, "n_messages": n_messages, "repeats": repeats,
+                                   "message_mb": runs["protocol"][0]["message_mb"]}
+            for mode, measured in runs.items():
+                row[f"{mode}_mb_per_s"] = statistics.median(r["mb_per_s"] for r in measured)
+                row[f"{mode}_runs_mb_per_s"] = [r["mb_per_s"] for r in measured]
+            row["ratio"] = row["curve_mb_per_s"] / row["protocol_mb_per_s"]
+            rows.append(row)
+    return rows
 
 
 def print_report(results: dict[str, Any]) -> None:
@@ -337,6 +379,11 @@ def print_report(results: dict[str, Any]) -> None:
     print(f"\nPUB->2 SUB weights ({lat['message_mb']:.1f} MB), publish to decoded: p50 {lat['p50_ms']:.2f} ms, "
           f"p99 {lat['p99_ms']:.2f} ms, max {lat['max_ms']:.2f} ms "
           f"({lat['deliveries']}/{lat['expected_deliveries']} deliveries)")
+    print("\nCURVE on (encrypted, ZAP authenticator) against the same protocol path in plaintext, median of repeats")
+    print(f"{'message':<30}{'MB':>7}{'plain MB/s':>12}{'CURVE MB/s':>12}{'ratio':>8}")
+    for row in results.get("curve", []):
+        print(f"{row['message']:<30}{row['message_mb']:>7.1f}{row['protocol_mb_per_s']:>12.0f}"
+              f"{row['curve_mb_per_s']:>12.0f}{row['ratio']:>8.2f}")
 
 
 def main() -> int:

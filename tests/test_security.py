@@ -43,7 +43,7 @@ from disastervc.common.wire.security import (
     stop_authenticator,
     write_signing_key,
 )
-from disastervc.common.wire.sockets import SocketConfig, recv_message, send_message
+from disastervc.common.wire.sockets import SocketConfig, bound_endpoint, recv_message, send_message
 from disastervc.services.actor.service import ActorService
 from disastervc.services.coordinator.cli import main as cluster_main
 from disastervc.services.coordinator.cluster import free_port, with_weights_key
@@ -546,3 +546,30 @@ def test_a_learner_with_a_signing_key_signs_every_weights_message(tmp_path: Path
         assert caught.value.reason == "signature"
     finally:
         learner.pub.close(linger=0)
+
+
+def test_recv_message_waits_for_the_whole_of_a_large_curve_message(keys_dir: Path) -> None:
+    """Under CURVE, poll reports a socket readable when a large message starts to arrive, before the whole
+    message can be received; recv_message must keep waiting until its timeout, not answer None then (it
+    did, 7 ms into a 10 s wait, for every 3.2 MB batch; the transport bench's receiver read that as a
+    stalled sender)."""
+    server_keys = CurveKeys.load(keys_dir, server=True)
+    batch = [b"header", np.zeros(3_200_000, np.uint8)]  # one sequence of city-earthquake, as in the bench
+    for _ in range(3):
+        sockets, client = Sockets(), Sockets()
+        authenticator = start_authenticator(sockets.context, server_keys)
+        try:
+            pull = sockets.make(zmq.PULL, bind="tcp://127.0.0.1:*", security=server_keys, role="trajectories")
+            push = client.make(zmq.PUSH, connect=bound_endpoint(pull), security=CurveKeys.load(keys_dir, client="actor"))
+            sender = threading.Timer(0.3, lambda: send_message(push, batch))
+            sender.start()
+            started = time.monotonic()
+            frames = recv_message(pull, timeout_ms=10_000)
+            sender.join()
+            assert frames is not None, f"None after {time.monotonic() - started:.3f} s of a 10 s wait"
+            assert bytes(frames[0]) == b"header" and len(frames[1]) == 3_200_000
+        finally:
+            client.close()
+            pull.close(linger=0)
+            stop_authenticator(authenticator)  # before the context ends: the ZAP handler has a socket in it
+            sockets.close()

@@ -196,15 +196,21 @@ def recv_message(sock: zmq.Socket, timeout_ms: int, *, copy: bool = False) -> li
     """One multipart message, or None if none arrives within ``timeout_ms`` (>= 0; never infinite).
 
     With ``copy=False`` the frames are zmq.Frame objects whose buffers back the decoded arrays.
+    A poll can report the socket readable before a whole message is there (under CURVE, as soon as a
+    large message starts to arrive); the wait then goes on until ``timeout_ms`` is up.
     """
     if isinstance(timeout_ms, bool) or not isinstance(timeout_ms, int) or timeout_ms < 0:
         raise ValueError(f"timeout_ms must be an int >= 0, got {timeout_ms!r}")
-    if not sock.poll(timeout_ms, zmq.POLLIN):
-        return None
-    try:
-        return sock.recv_multipart(flags=zmq.NOBLOCK, copy=copy)
-    except zmq.Again:
-        return None
+    deadline = time.monotonic() + timeout_ms / 1000
+    remaining_ms = timeout_ms
+    while sock.poll(remaining_ms, zmq.POLLIN):
+        try:
+            return sock.recv_multipart(flags=zmq.NOBLOCK, copy=copy)
+        except zmq.Again:
+            remaining_ms = max(0, int((deadline - time.monotonic()) * 1000))
+            if remaining_ms == 0:
+                return None
+    return None
 
 
 class Heartbeat:
