@@ -337,10 +337,11 @@ def run(quick: bool) -> dict[str, Any]:
                 runs[mode].append(measure(mode, n_sequences, n_messages))
         throughput.append(_summary_row(label, runs, n_messages, repeats))
     latency = measure_broadcast_latency(n_subscribers=2, n_versions=30 if quick else 200, interval_s=0.02)
-    return {"curve": measure_curve_cost(quick, repeats), "host": {"platform": platform.platform(), "cpus": mp.cpu_count(), "python": platform.python_version(),
+    curve = measure_curve_cost(quick, repeats)
+    return {"host": {"platform": platform.platform(), "cpus": mp.cpu_count(), "python": platform.python_version(),
                      "pyzmq": zmq.__version__, "libzmq": zmq.zmq_version(),
                      "load_average_1min_at_end": os.getloadavg()[0]},
-            "target_ratio": TARGET_RATIO, "throughput": throughput, "weight_broadcast": latency}
+            "target_ratio": TARGET_RATIO, "throughput": throughput, "weight_broadcast": latency, "curve": curve}
 
 
 def measure_curve_cost(quick: bool, repeats: int) -> list[dict[str, Any]]:

@@ -89,8 +89,8 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         rows.append(_row("2 transport", "weight broadcast, p99 ms", lat["p99_ms"], None, "-", "-", None))
         for entry in transport.get("curve", []):
             rows.append(_row("2 transport", f"CURVE on: trajectory batches ({entry['message']}, "
-                             f"{entry['message_mb']:.1f} MB), MB/s", entry["curve_mb_per_s"], entry["protocol_mb_per_s"],
-                             "the same protocol path in plaintext", "-", None))
+                             f"{entry['message_mb']:.1f} MB), MB/s", entry["curve_mb_per_s"],
+                             entry["protocol_mb_per_s"], "the same protocol path in plaintext", "-", None))
     learner = results.get("learner")
     if learner:
         for model in learner["models"]:

@@ -560,8 +560,9 @@ def test_recv_message_waits_for_the_whole_of_a_large_curve_message(keys_dir: Pat
         authenticator = start_authenticator(sockets.context, server_keys)
         try:
             pull = sockets.make(zmq.PULL, bind="tcp://127.0.0.1:*", security=server_keys, role="trajectories")
-            push = client.make(zmq.PUSH, connect=bound_endpoint(pull), security=CurveKeys.load(keys_dir, client="actor"))
-            sender = threading.Timer(0.3, lambda: send_message(push, batch))
+            push = client.make(zmq.PUSH, connect=bound_endpoint(pull),
+                               security=CurveKeys.load(keys_dir, client="actor"))
+            sender = threading.Timer(0.3, send_message, args=(push, batch))
             sender.start()
             started = time.monotonic()
             frames = recv_message(pull, timeout_ms=10_000)
