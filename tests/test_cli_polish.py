@@ -55,3 +55,14 @@ def test_building_the_package_gives_no_setuptools_warnings(tmp_path: Path):
     built = tmp_path / "lib" / "disastervc" / "common"
     assert (built / "sim" / "scenes" / "tiny.json").is_file()
     assert (built / "experiments" / "data" / "reference_results.json").is_file()
+
+
+def test_an_actor_whose_episode_log_cannot_be_opened_says_which_file(tmp_path: Path):
+    blocker = tmp_path / "not-a-folder"
+    blocker.write_text("a file where the log's folder should be")
+    wanted = blocker / "actor0.jsonl"
+    result = subprocess.run([sys.executable, "-m", "disastervc.services.actor", "--scene", "tiny", "--metrics-port",
+                             "0", "--episode-log", str(wanted)], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 1, result.stderr[-2000:]
+    assert f"cannot open the episode log {wanted}" in result.stderr
+    assert "Traceback" not in result.stderr

@@ -19,6 +19,7 @@ from prometheus_client.parser import text_string_to_metric_families
 from disastervc.common.evaluation.report import format_number
 from disastervc.common.training.checkpoint import latest_checkpoint, load_checkpoint
 from disastervc.common.training.summary import TRANSPORT_KEYS
+from disastervc.services.actor.service import read_episode_log
 from disastervc.services.coordinator.cluster import ephemeral_port_floor, free_port
 from disastervc.services.coordinator.scrape import parse_samples, scrape_text, total
 
@@ -108,6 +109,13 @@ def test_cluster_up_trains_with_two_actors_and_leaves_nothing_behind(tmp_path):
     assert reported == {"actor0", "actor1"}
     assert all(0.0 <= r["zeta"] <= 1.0 and r["xi"] >= 0.0
                for line in timeline for r in line["episode_reports"].values())
+    # each actor's episode log holds every episode it finished (the metrics keep only the newest), in order
+    logged = {name: read_episode_log(run_dir / "episodes" / f"{name}.jsonl") for name in ("actor0", "actor1")}
+    assert sum(len(lines) for lines in logged.values()) == summary["episodes"]
+    for index, lines in enumerate(logged.values()):
+        assert lines and all(line["actor"] == index and 0.0 <= line["zeta"] <= 1.0 for line in lines)
+        assert [line["time"] for line in lines] == sorted(line["time"] for line in lines)
+        assert 0 < lines[-1]["actor_env_steps"] <= processes[f"actor{index}"]["env_steps"]
     # every batch an actor sent is accounted for, with the counters the processes ended with: taken into
     # the RER, refused, or in flight at the stop (the replay read it while the actors stopped); none lost
     assert set(TRANSPORT_KEYS) <= set(summary)

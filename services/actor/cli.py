@@ -22,14 +22,17 @@ from disastervc.services.runtime import EXIT_NO_WEIGHTS, StopSignal, load_settin
               help="This actor's number (seeds its envs, labels its metrics).")
 @click.option("--envs", "n_envs", type=click.IntRange(min=1), help="Envs stepped together (default: one batch).")
 @click.option("--max-env-steps", type=click.IntRange(min=1), help="Stop after this many env steps.")
+@click.option("--episode-log", type=click.Path(dir_okay=False, path_type=Path),
+              help="Append one JSON line per finished episode to this file (time, env steps, metrics).")
 def main(config_file: Path | None, metrics_port: int | None, log_file: Path | None, actor_id: int,
-         n_envs: int | None, max_env_steps: int | None, **flags: Any) -> None:
+         n_envs: int | None, max_env_steps: int | None, episode_log: Path | None, **flags: Any) -> None:
     """Step DisasterSim envs with the newest weights and push trajectory batches to the replay."""
     train_flags, cluster_flags = split_flags(flags)
     settings = load_settings(config_file, train_flags, cluster_flags)
     log, metrics = start_process(f"actor{actor_id}", log_file, metrics_port, settings.cluster.metrics_host)
     try:
-        service = ActorService(actor_id, ResolvedRun.resolve(settings.train), settings.cluster, metrics, n_envs=n_envs)
+        service = ActorService(actor_id, ResolvedRun.resolve(settings.train), settings.cluster, metrics, n_envs=n_envs,
+                               episode_log=episode_log)
     except (SceneError, ValueError) as exc:
         raise click.ClickException(str(exc)) from None
     try:

@@ -3,7 +3,9 @@ PUSHes n-step trajectory batches to the replay, and takes the newest weights the
 
 A new actor waits for its first weights (the learner re-publishes the latest periodically, so an
 actor joining after the last publish still gets them). It reports its weight version, policy lag,
-finished episodes' metrics and where its time goes.
+finished episodes' metrics and where its time goes. With an episode log it also appends one JSON line
+per finished episode (every one, where the metrics keep only the newest): the wall-clock time it was
+handed to the actor, the actor's env steps then, and the episode's metrics.
 
 On a stop it makes no further batch: one it was still making or waiting to send is counted as dropped
 ("stopped"), and the ones already queued leave for the replay within ``cluster.stop_flush_s``.
@@ -11,8 +13,11 @@ On a stop it makes no further batch: one it was still making or waiting to send 
 
 from __future__ import annotations
 
+import json
 import logging
 import time
+from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 import torch
@@ -43,7 +48,7 @@ class ActorService:
     """Owns the actor's sockets around a RolloutWorker."""
 
     def __init__(self, actor_id: int, run: ResolvedRun, cluster: ClusterConfig, metrics: MetricsRegistry,
-                 n_envs: int | None = None) -> None:
+                 n_envs: int | None = None, episode_log: Path | None = None) -> None:
         self.actor_id = actor_id
         self.train = train = run.train
         self.cluster = cluster
@@ -67,6 +72,7 @@ class ActorService:
         self.schema = weights_schema(DecodeLimits(max_message_bytes=2 * (tensor_bytes + header_bytes)))
         self.signer = load_weights_signer(cluster)  # set: only weights that verify are loaded
         self._metrics(metrics)
+        self.episode_log = open_episode_log(episode_log)
 
     def _metrics(self, metrics: MetricsRegistry) -> None:
         label = str(self.actor_id)
@@ -122,6 +128,7 @@ class ActorService:
     def run(self, stop, max_env_steps: int | None = None) -> None:  # noqa: ANN001
         log.info("actor %d: %d envs, trajectories to %s, weights from %s", self.actor_id,
                  self.worker.envs.n_envs, self.cluster.trajectories, self.cluster.weights)
+        episode_log = self.episode_log
         try:
             self.wait_for_weights(stop)
             while not stop.is_set() and (max_env_steps is None or self.worker.env_steps < max_env_steps):
@@ -129,7 +136,7 @@ class ActorService:
                 self._take_weights(timeout_ms=0)
                 batch, finished, timing = self.worker.collect()
                 self.m_env_steps.inc(batch.n_transitions)
-                self._record_episodes(finished)
+                self._record_episodes(finished, episode_log)
                 encoded = time.perf_counter()
                 meta = {"actor_id": self.actor_id, "episodes": [_episode_meta(e) for e in finished]}
                 frames = self.peer.encode("trajectory", batch.arrays(), meta)
@@ -148,6 +155,8 @@ class ActorService:
                 self.m_seconds.labels(part="waiting").inc(done - queued)
                 self.m_seconds.labels(part="other").inc(max(encoded - started - timing.env_s - timing.policy_s, 0))
         finally:
+            if episode_log is not None:
+                episode_log.close()
             self.sub.close(linger=0)
             # the batches still queued leave for the replay, which reads on while the actors stop; what
             # cannot leave within stop_flush_s (a replay gone) is what summary.json reports as lost
@@ -163,11 +172,41 @@ class ActorService:
             self.m_blocked.inc()
         return False
 
-    def _record_episodes(self, finished: list[FinishedEpisode]) -> None:
+    def _record_episodes(self, finished: list[FinishedEpisode], episode_log: TextIO | None = None) -> None:
+        now = time.time()
         for episode in finished:
             self.m_episodes.inc()
             for name, gauge in self.m_episode.items():
                 gauge.set(getattr(episode, name) * catalogue.EPISODE_GAUGE_SCALE.get(name, 1.0))
+            if episode_log is not None:
+                line = {"time": round(now, 3), "actor": self.actor_id, "actor_env_steps": self.worker.env_steps,
+                        **_episode_meta(episode)}
+                episode_log.write(json.dumps(line) + "\n")
+        if episode_log is not None and finished:
+            episode_log.flush()
+
+
+def open_episode_log(path: Path | None) -> TextIO | None:
+    """The episode log opened for appending (a restarted actor goes on in the same file), its folder made;
+    None without a path. ValueError naming the file when it cannot be opened."""
+    if path is None:
+        return None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return path.open("a", encoding="utf-8")
+    except OSError as exc:
+        raise ValueError(f"cannot open the episode log {path}: {exc.strerror or exc}") from None
+
+
+def read_episode_log(path: Path) -> list[dict[str, float]]:
+    """The lines of an episode log; a last line cut short (the actor killed while writing) is left out."""
+    lines = []
+    for text in path.read_text(encoding="utf-8").splitlines():
+        try:
+            lines.append(json.loads(text))
+        except json.JSONDecodeError:
+            continue
+    return lines
 
 
 def _episode_meta(episode: FinishedEpisode) -> dict[str, float]:

@@ -36,6 +36,7 @@ from disastervc.services.coordinator.curves import ClusterCurves, add_evaluation
 from disastervc.services.coordinator.launch import (
     FINAL_METRICS_SUFFIX,
     check_remote_hosts,
+    episode_log_path,
     final_metrics_from_log,
     plan_processes,
     process_spec,
@@ -220,7 +221,8 @@ class ClusterRun:
             p = port()
             specs.append(ProcessSpec(f"actor{index}", "actor", (*base, "disastervc.services.actor", *common,
                                      "--actor-id", str(index), "--metrics-port", str(p),
-                                     "--log-file", str(logs / f"actor{index}.log"), *final(f"actor{index}")),
+                                     "--log-file", str(logs / f"actor{index}.log"), *final(f"actor{index}"),
+                                     "--episode-log", str(episode_log_path(self.run_dir, f"actor{index}"))),
                                      logs / f"actor{index}.stdout", p, host))
         return specs
 

@@ -37,6 +37,9 @@ from disastervc.services.coordinator.supervisor import ProcessSpec
 SSH_BASE_OPTIONS = ("-T", "-o", "BatchMode=yes", "-o", "ServerAliveInterval=5", "-o", "ServerAliveCountMax=3")
 """No pty; never prompt (key authentication only); give up on a dead connection within ~15 s."""
 PROCESS_CONFIG_DIR = "process-config"
+EPISODES_DIR = "episodes"
+"""RUN_DIR/episodes/actorN.jsonl: each local actor's episode log (``dvc-actor --episode-log``), one line per
+finished episode; a remote actor's stays on its host (its metrics still carry the newest episode)."""
 FINAL_METRICS_SUFFIX = ".final.prom"
 """RUN_DIR/metrics/NAME.final.prom: a process's metrics as it ended (``--final-metrics``), which the
 coordinator reads into summary.json. On an SSH host the file is on that host's disk: the remote wrapper
@@ -136,6 +139,8 @@ def _planned(cluster: ClusterConfig, run_dir: Path, host: HostConfig, name: str,
     args += ("--final-metrics", str(final_metrics_path(run_dir, name)))  # remote: printed back by the wrapper
     if not host.remote:  # remote logs come back through ssh's stdout
         args += ("--log-file", str(run_dir / "logs" / f"{name}.log"))
+        if service == "actor":
+            args += ("--episode-log", str(episode_log_path(run_dir, name)))
     return PlannedProcess(name, service, host, args, metrics_port, process_cluster(cluster, host), config_path)
 
 
@@ -159,6 +164,11 @@ def process_spec(planned: PlannedProcess, config_text: str, run_dir: Path, grace
 def ssh_argv(host: HostConfig, remote_command_text: str) -> tuple[str, ...]:
     """``ssh`` (the system's OpenSSH client) running ``remote_command_text`` on ``host``."""
     return ("ssh", *SSH_BASE_OPTIONS, *host.ssh_options, "--", host.destination, remote_command_text)
+
+
+def episode_log_path(run_dir: Path, name: str) -> Path:
+    """Where the local actor ``name`` appends its finished episodes."""
+    return run_dir / EPISODES_DIR / f"{name}.jsonl"
 
 
 def final_metrics_path(run_dir: Path, name: str) -> Path:
