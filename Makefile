@@ -45,7 +45,8 @@ $(RLLIB_STAMP): pyproject.toml setup.py
 
 bench-rllib-env: $(RLLIB_STAMP)
 
-# About 30 minutes; writes bench/results.json and bench/RESULTS.md. Run it on an otherwise idle machine.
+# About 1.5 hours (the race against RLlib is most of it); writes bench/results.json and bench/RESULTS.md.
+# Run it on an otherwise idle machine.
 bench: install bench-rllib-env
 	$(BIN)/python bench/run_all.py
 

@@ -2,8 +2,9 @@
 time and memory go, and the wall time the cluster takes to reach a fixed xi on the tiny scene.
 
 Run: ``.venv/bin/python bench/bench_cluster.py [--actors 1 2 4] [--env-steps 6000] [--algo impact]
-[--xi-target 0.003]``; writes bench/results_cluster.json. It starts real clusters (separate processes,
-loopback ZeroMQ) and reads their ``summary.json``, ``metrics/*.prom`` and ``timeline.jsonl``.
+[--xi-target 0.2] [--xi-only --seed 1]``; writes bench/results_cluster.json. It starts real clusters
+(separate processes, loopback ZeroMQ) and reads their ``summary.json``, ``metrics/*.prom``,
+``timeline.jsonl`` and, for time to xi, the actors' episode logs.
 """
 
 from __future__ import annotations
@@ -15,15 +16,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections import deque
 from pathlib import Path
 from typing import Any
+
+from xi_race import read_episode_lines, seconds_to_xi, xi_curve  # bench/, beside this script
 
 from disastervc.services.coordinator.scrape import parse_samples, total
 
 RESULTS_PATH = Path(__file__).with_name("results_cluster.json")
-XI_WINDOW = 10
-"""Episode reports averaged for the time-to-xi criterion (RLlib's side: its last 10 episodes)."""
 
 
 def cluster_command(algo: str, actors: int, env_steps: int, scene: str, run_dir: Path) -> list[str]:
@@ -89,33 +89,44 @@ def throughput_run(algo: str, actors: int, env_steps: int, scene: str) -> dict[s
         summary = json.loads((run_dir / "summary.json").read_text())
         processes = {name: process_figures(run_dir, name) for name in summary["processes"]}
         timeline = read_timeline(run_dir)
+        buffer = replay_uses(run_dir)
     learner = processes["learner"]
     return {"algo": algo, "actors": actors, "wall_s": summary["wall_s"], "env_steps_sent": summary["env_steps"],
             "consumed_env_steps_per_s": learner["transitions"] / summary["wall_s"], **steady_rates(timeline),
-            "updates": summary["updates"], "processes": processes,
+            "updates": summary["updates"], "processes": processes, "buffer": buffer,
             "rss_total_bytes": sum(p["rss_bytes"] for p in processes.values())}
 
 
-def time_to_xi(algo: str, actors: int, scene: str, xi_target: float, seconds: float) -> dict[str, Any]:
-    """Train until the mean of the last XI_WINDOW episode reports reaches ``xi_target`` (or ``seconds``
-    pass), timed from the coordinator's start; the cluster is stopped with SIGINT like a user's Ctrl-C."""
+def replay_uses(run_dir: Path) -> dict[str, float] | None:
+    """The RER's counts as RLlib's instrumented circular buffer gives them (bench_rllib.buffer_uses):
+    batches put (accepted into the RER), batches used at least once (served for a first time: the uses
+    histogram's first bucket) and gets (every use). None if the replay left no metrics (synchronous runs)."""
+    path = run_dir / "metrics" / "replay.prom"
+    if not path.exists():
+        return None
+    samples = parse_samples(path.read_text())
+    return {"batches_put": total(samples, "dvc_replay_intake_batches_total", outcome="accepted"),
+            "batches_used": total(samples, "dvc_replay_uses_per_batch_bucket", le="1.0"),
+            "gets": total(samples, "dvc_replay_uses_per_batch_count")}
+
+
+def time_to_xi(algo: str, actors: int, scene: str, xi_target: float, seconds: float, seed: int = 0
+               ) -> dict[str, Any]:
+    """Train until the mean xi of the last XI_WINDOW finished episodes reaches ``xi_target`` (or ``seconds``
+    pass), timed from the coordinator's launch, read from the actors' episode logs (RUN_DIR/episodes/) by
+    xi_race.seconds_to_xi, as RLlib's side is; the cluster is stopped with SIGINT like a user's Ctrl-C."""
     with tempfile.TemporaryDirectory() as folder:
         run_dir = Path(folder) / "run"
-        process = subprocess.Popen(cluster_command(algo, actors, 10**9, scene, run_dir),
-                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        reached, curve, recent, seen = None, [], deque(maxlen=XI_WINDOW), 0
+        command = [*cluster_command(algo, actors, 10**9, scene, run_dir), "--seed", str(seed)]
+        started = time.time()
+        process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        reached, lines = None, []
         deadline = time.monotonic() + seconds
         try:
             while time.monotonic() < deadline and reached is None and process.poll() is None:
                 time.sleep(1.0)
-                timeline = read_timeline(run_dir)
-                for line in timeline[seen:]:
-                    for report in line["episode_reports"].values():
-                        recent.append(report["xi"])
-                        curve.append([line["wall_s"], line["env_steps"], report["xi"]])
-                        if len(recent) == XI_WINDOW and sum(recent) / XI_WINDOW >= xi_target and reached is None:
-                            reached = line["wall_s"]
-                seen = len(timeline)
+                lines = read_episode_lines(sorted((run_dir / "episodes").glob("*.jsonl")))
+                reached = seconds_to_xi(lines, started, xi_target)
         finally:
             process.send_signal(signal.SIGINT)
             try:
@@ -123,8 +134,11 @@ def time_to_xi(algo: str, actors: int, scene: str, xi_target: float, seconds: fl
             except subprocess.TimeoutExpired:
                 process.kill()
                 process.wait()
-    return {"algo": algo, "actors": actors, "scene": scene, "xi_target": xi_target, "seconds_cap": seconds,
-            "seconds_to_xi": reached, "xi_curve": curve}
+    if reached is not None and reached > seconds:  # reached between the last read and the deadline's
+        reached = None
+    return {"algo": algo, "actors": actors, "scene": scene, "seed": seed, "xi_target": xi_target,
+            "seconds_cap": seconds, "seconds_to_xi": reached, "episodes": len(lines),
+            "xi_curve": xi_curve(lines, started)}
 
 
 def print_report(results: dict[str, Any]) -> None:
@@ -157,12 +171,16 @@ def main() -> int:
     parser.add_argument("--xi-target", type=float, default=None, help="also time a run on --xi-scene to this xi")
     parser.add_argument("--xi-scene", default="tiny")
     parser.add_argument("--xi-seconds", type=float, default=300.0)
+    parser.add_argument("--xi-only", action="store_true", help="only the time-to-xi run (needs --xi-target)")
+    parser.add_argument("--seed", type=int, default=0, help="training seed of the time-to-xi run")
     parser.add_argument("--output", type=Path, default=RESULTS_PATH)
     args = parser.parse_args()
-    results: dict[str, Any] = {"scene": args.scene, "algo": args.algo,
-                               "runs": [throughput_run(args.algo, n, args.env_steps, args.scene) for n in args.actors]}
+    if args.xi_only and args.xi_target is None:
+        parser.error("--xi-only needs --xi-target")
+    results: dict[str, Any] = {"scene": args.scene, "algo": args.algo, "runs": [] if args.xi_only else
+                               [throughput_run(args.algo, n, args.env_steps, args.scene) for n in args.actors]}
     if args.xi_target is not None:
-        results["time_to_xi"] = time_to_xi(args.algo, 2, args.xi_scene, args.xi_target, args.xi_seconds)
+        results["time_to_xi"] = time_to_xi(args.algo, 2, args.xi_scene, args.xi_target, args.xi_seconds, args.seed)
     args.output.write_text(json.dumps(results, indent=1) + "\n")
     print_report(results)
     return 0

@@ -21,38 +21,69 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from xi_race import race_summary  # bench/, beside this script
 
 HERE = Path(__file__).parent
 RLLIB_PYTHON = HERE / ".venv-rllib" / "bin" / "python"
-XI_TARGET = 0.003
-"""Fixed xi of the time-to-xi race on the tiny scene: about 2.3x the uniform random policy's 0.0013."""
+XI_TARGET = 0.2
+"""Fixed xi of the time-to-xi race on the tiny scene, under the second reading of the serviced set: about
+2.5x the uniform random policy's 0.079 (50 episodes; its mean over 10 episodes has a spread of about
+0.02) and a quarter of SP (GA)'s 0.819. (The first reading's 0.003 is reached by the untrained policy's
+first episodes.) IMPACT through our cluster reached it in 103 s in one calibration run."""
+
+
+RACE_PAIRS = 4
+"""Throughput rounds of the race, each a pair (ours, RLlib's), in A-B-B-A order: A-B, B-A, A-B, B-A, so
+linear drift in the machine's speed falls on both systems alike."""
+XI_SEEDS = 5
+"""Training seeds of the time-to-xi race per side, alternating which side goes first."""
+
+
+def race_order(pairs: int) -> list[tuple[int, str]]:
+    """(round, side) in the order they run: A-B-B-A... over ``pairs`` rounds, "ours" first in odd rounds."""
+    order = []
+    for number in range(1, pairs + 1):
+        sides = ("ours", "rllib") if number % 2 == 1 else ("rllib", "ours")
+        order += [(number, side) for side in sides]
+    return order
 
 
 def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
     """(script, arguments, interpreter) of each benchmark, in order."""
     py = Path(sys.executable)
     xi_seconds = "60" if quick else "300"
-    return [
+    plan = [
         ("bench_sim.py", ["--quick"] if quick else [], py),
         ("bench_transport.py", ["--quick"] if quick else [], py),
         ("bench_learner.py", ["--seconds", "1" if quick else "5", "--profile"], py),
         # scaling: the full model (our main job) with 1, 2 and 4 actors
         ("bench_cluster.py", ["--actors", "1", "2", "4", "--env-steps", "1500" if quick else "15000",
                               "--output", str(HERE / "results_cluster.json")], py),
-        # the same algorithm as APPO (IMPACT: no MHRA, no PC), 2 actors, and the race to a fixed xi
-        ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "80000",
-                              "--xi-target", str(XI_TARGET), "--xi-seconds", xi_seconds,
-                              "--output", str(HERE / "results_cluster_impact.json")], py),
         ("profile_cluster.py", ["--seconds", "5" if quick else "20", "--warmup", "10" if quick else "20"], py),
-        ("bench_rllib.py", ["--seconds", "20" if quick else "120", "--xi-target", str(XI_TARGET),
-                            "--xi-seconds", xi_seconds], RLLIB_PYTHON),
-        # a second round of both throughput runs, in the same order: this VM's speed drifts over minutes,
-        # and ours then APPO then ours then APPO puts each system in both halves of the comparison
-        ("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps", "3000" if quick else "80000",
-                              "--output", str(HERE / "results_cluster_impact_2.json")], py),
-        ("bench_rllib.py", ["--seconds", "20" if quick else "120",
-                            "--output", str(HERE / "results_rllib_2.json")], RLLIB_PYTHON),
     ]
+    # the race: the same algorithm as APPO (IMPACT: no MHRA, no PC), 2 actors / 2 env runners
+    for number, side in race_order(1 if quick else RACE_PAIRS):
+        output = str(HERE / f"results_race_{side}_r{number}.json")
+        if side == "ours":
+            plan.append(("bench_cluster.py", ["--actors", "2", "--algo", "impact", "--env-steps",
+                                              "3000" if quick else "80000", "--output", output], py))
+        else:
+            plan.append(("bench_rllib.py", ["--seconds", "20" if quick else "120", "--output", output], RLLIB_PYTHON))
+    for seed in range(1 if quick else XI_SEEDS):
+        for side in (("ours", "rllib") if seed % 2 == 0 else ("rllib", "ours")):
+            output = str(HERE / f"results_xi_{side}_s{seed}.json")
+            xi = ["--xi-only", "--xi-target", str(XI_TARGET), "--xi-seconds", xi_seconds, "--seed", str(seed),
+                  "--output", output]
+            plan.append(("bench_cluster.py", ["--algo", "impact", *xi], py) if side == "ours"
+                        else ("bench_rllib.py", xi, RLLIB_PYTHON))
+    return plan
+
+
+def part_key(script: str, script_args: list[str]) -> str:
+    """The name a step's exit code is kept under: its output file where it names one, else its script."""
+    if "--output" in script_args:
+        return Path(script_args[script_args.index("--output") + 1]).name
+    return script
 
 
 def load(name: str) -> dict[str, Any] | None:
@@ -103,31 +134,7 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
             act = model["actor_obs_per_s"]["median"]
             rows.append(_row("3 learner", f"{model['model']}: actor inference, obs/s (batches of 16)", act, None, "-",
                              ">= 1,000" if full else "-", act >= 1000 if full else None))
-    impact, rllib = results.get("cluster_impact"), results.get("rllib")
-    if impact:
-        rounds = end_to_end_rounds(results)
-        ours, theirs = _mean_of(rounds, "ours"), _mean_of(rounds, "theirs")
-        rows.append(_row("4 end to end", "IMPACT, 2 actors, city-earthquake: env steps/s learned from (steady"
-                         + (f", mean of {len(rounds)} rounds)" if len(rounds) > 1 else ")"),
-                         ours, theirs, "RLlib APPO, same env, network and batches", ">= 2 x RLlib",
-                         ours >= 2 * theirs if theirs else None))
-        if len(rounds) > 1:
-            for number, one in enumerate(rounds, 1):
-                rows.append(_row("4 end to end", f"round {number}: IMPACT env steps/s learned from", one["ours"],
-                                 one["theirs"], "RLlib APPO, run right after", "-", None))
-        ours_t = _mean_of(rounds, "ours_trained")
-        theirs_t = _mean_of(rounds, "theirs_trained")
-        rows.append(_row("4 end to end", "IMPACT: learner transitions/s (every replayed use)", ours_t, theirs_t,
-                         "RLlib APPO", "-", None))
-        ours_xi, ours_cap = _time_to_xi(impact)
-        theirs_xi, theirs_cap = _time_to_xi(rllib)
-        ok = _no_slower(ours_xi, theirs_xi) if ours_cap is not None and theirs_cap is not None else None
-        row = _row("4 end to end", f"time to xi >= {XI_TARGET} on tiny, s (lower is better)", ours_xi, theirs_xi,
-                   "RLlib APPO", "<= RLlib", ok)
-        for side, value, cap in (("ours", ours_xi, ours_cap), ("reference", theirs_xi, theirs_cap)):
-            if value is None and cap is not None:
-                row[f"{side}_text"] = f"not reached in {cap:.0f}"
-        rows.append(row)
+    rows += race_rows(results.get("race") or {})
     cluster = results.get("cluster")
     if cluster:
         for run in cluster["runs"]:
@@ -181,31 +188,6 @@ def simulator_rows(sim: dict[str, Any]) -> list[dict[str, Any]]:
     return rows
 
 
-def end_to_end_rounds(results: dict[str, Any]) -> list[dict[str, float | None]]:
-    """Each round's steady throughput of ours (IMPACT, 2 actors) and of RLlib APPO run after it: round 1
-    from the parts ``cluster_impact`` and ``rllib``, round 2 from ``cluster_impact_2`` and ``rllib_2``
-    where that round ran."""
-    rounds = []
-    for suffix in ("", "_2"):
-        impact, rllib = results.get(f"cluster_impact{suffix}"), results.get(f"rllib{suffix}")
-        if not impact:
-            continue
-        run, throughput = impact["runs"][0], (rllib or {}).get("throughput")
-        rounds.append({"ours": run["sampled_env_steps_per_s"], "ours_trained": run["trained_env_steps_per_s"],
-                       "theirs": throughput["sampled_env_steps_per_s"] if throughput else None,
-                       "theirs_trained": throughput["trained_env_steps_per_s"] if throughput else None})
-    return rounds
-
-
-def _mean_of(rounds: list[dict[str, float | None]], key: str) -> float | None:
-    """Mean of ``key`` over the rounds; None unless every round has it (a mean over different rounds
-    for the two systems would compare different halves of the run)."""
-    values = [one[key] for one in rounds]
-    if not values or any(value is None for value in values):
-        return None
-    return float(np.mean(values))
-
-
 def step_cost_fit(batched_rates: dict[str, float]) -> tuple[float, float] | None:
     """Least-squares line through the seconds one batched step takes against its N envs: (fixed
     microseconds per call, microseconds per env). The fixed part is what a step costs whatever the
@@ -219,19 +201,101 @@ def step_cost_fit(batched_rates: dict[str, float]) -> tuple[float, float] | None
     return float(fixed * 1e6), float(per_env * 1e6)
 
 
-def _time_to_xi(results: dict[str, Any] | None) -> tuple[float | None, float | None]:
-    """(seconds to the xi target or None if not reached, the time cap or None if not run)."""
-    entry = (results or {}).get("time_to_xi")
-    if not entry:
+def race_rows(race: dict[str, Any]) -> list[dict[str, Any]]:
+    """Section 4: the race against RLlib's APPO. Throughput: the mean over the A-B-B-A rounds of ours /
+    APPO's env steps/s learned from, each round shown; ok only with at least 3 rounds, every one with both
+    figures, a mean ratio >= 2 and no round under 1.5. Time to xi: each side's median over its seeds
+    (xi_race.race_summary); ok when ours is no slower. A figure missing on either side fails the row."""
+    rows: list[dict[str, Any]] = []
+    rounds = race.get("rounds", [])
+    if rounds:
+        pairs = [(one["ours"], one["theirs"]) for one in rounds]
+        complete = all(ours is not None and theirs for ours, theirs in pairs)
+        ratios = [ours / theirs for ours, theirs in pairs if ours is not None and theirs]
+        mean_ratio = float(np.mean(ratios)) if complete else None
+        ours_mean = float(np.mean([o for o, _ in pairs])) if complete else None
+        theirs_mean = float(np.mean([t for _, t in pairs])) if complete else None
+        ok = complete and len(rounds) >= 3 and mean_ratio >= 2 and min(ratios) >= 1.5
+        spread = f", ratio {min(ratios):.2f}-{max(ratios):.2f}" if ratios else ""
+        row = _row("4 end to end", f"IMPACT, 2 actors, city-earthquake: env steps/s learned from (steady sampled x "
+                   f"share of batches used; mean of {len(rounds)} A-B-B-A rounds{spread})", ours_mean, theirs_mean,
+                   "RLlib APPO, same env, network and batches", ">= 2 x (every round >= 1.5 x, >= 3 rounds)", ok)
+        row["ratio"] = mean_ratio  # the mean of the rounds' ratios, as judged
+        if not complete:
+            row["ours_text" if any(o is None for o, _ in pairs) else "reference_text"] = "missing in a round"
+        rows.append(row)
+        for one in rounds:
+            rows.append(_row("4 end to end", f"round {one['round']} ({one['order']}): env steps/s learned from",
+                             one["ours"], one["theirs"], "RLlib APPO, the same round", "-", None))
+        trained = [(one["ours_trained"], one["theirs_trained"]) for one in rounds]
+        if all(o is not None and t is not None for o, t in trained):
+            rows.append(_row("4 end to end", "IMPACT: transitions/s trained (steady sampled x gets per batch), "
+                             "mean of rounds",
+                             float(np.mean([o for o, _ in trained])), float(np.mean([t for _, t in trained])),
+                             "RLlib APPO", "-", None))
+    xi = race.get("xi")
+    if xi:
+        ours, theirs = xi["ours"], xi["theirs"]
+        row = _row("4 end to end", f"time to xi >= {XI_TARGET} on tiny, s, median of {ours['seeds']} / "
+                   f"{theirs['seeds']} seeds (lower is better)", ours["median_s"], theirs["median_s"],
+                   "RLlib APPO", "<= RLlib", _no_slower(ours, theirs, XI_SEEDS))
+        for side, summary in (("ours", ours), ("reference", theirs)):
+            row[f"{side}_text"] = _race_text(summary)
+        rows.append(row)
+    return rows
+
+
+def _race_text(summary: dict[str, Any]) -> str:
+    """A side's median and spread as the table shows them."""
+    if summary["seeds"] == 0:
+        return "missing"
+    spread = (f" ({summary['min_s']:.0f}-{summary['max_s']:.0f}, {summary['reached']}/{summary['seeds']} reached)"
+              if summary["reached"] else f" (0/{summary['seeds']} reached)")
+    head = f"{summary['median_s']:.0f}" if summary["median_s"] is not None else f"not reached in {summary['cap_s']:.0f}"
+    return head + spread
+
+
+def _no_slower(ours: dict[str, Any], theirs: dict[str, Any], seeds: int) -> bool:
+    """Ours reached the xi no later than APPO at the median. Fewer than ``seeds`` seeds on a side (a part
+    missing) fails, and so does a race neither side finished: there is nothing to judge ours by."""
+    if ours["seeds"] < seeds or theirs["seeds"] < seeds:
+        return False
+    if ours["median_s"] is None:
+        return False
+    return theirs["median_s"] is None or ours["median_s"] <= theirs["median_s"]
+
+
+def one_definition(figures: dict[str, Any] | None) -> tuple[float | None, float | None]:
+    """(env steps/s learned from, transitions/s trained) of one side's throughput run, by one definition
+    from the counts both sides record the same way (``buffer``: batches put in the RER or circular
+    buffer, batches used at least once, gets): the steady sampled rate times the share of batches used at
+    least once, and times the gets per batch put. (None, None) without those counts: a figure missing."""
+    if not figures or not figures.get("buffer") or not figures["buffer"].get("batches_put"):
         return None, None
-    return entry["seconds_to_xi"], entry["seconds_cap"]
+    buffer, sampled = figures["buffer"], figures["sampled_env_steps_per_s"]
+    return (sampled * buffer["batches_used"] / buffer["batches_put"],
+            sampled * buffer["gets"] / buffer["batches_put"])
 
 
-def _no_slower(ours: float | None, theirs: float | None) -> bool | None:
-    """Ours reached the xi no later than theirs (None: neither reached it, nothing to compare)."""
-    if ours is None or theirs is None:
-        return None if ours is None and theirs is None else ours is not None
-    return ours <= theirs
+def load_race(quick: bool) -> dict[str, Any]:
+    """The race's part files: each round's steady throughput of both sides, and each side's time-to-xi
+    seeds summarised (xi_race.race_summary). A part that did not run counts as missing (None)."""
+    rounds = []
+    for number in sorted({n for n, _ in race_order(1 if quick else RACE_PAIRS)}):
+        ours, theirs = load(f"results_race_ours_r{number}.json"), load(f"results_race_rllib_r{number}.json")
+        run = (ours or {}).get("runs", [None])[0] if ours else None
+        learned, trained = one_definition(run)
+        their_learned, their_trained = one_definition((theirs or {}).get("throughput"))
+        rounds.append({"round": number, "order": "ours first" if number % 2 == 1 else "APPO first",
+                       "ours": learned, "ours_trained": trained, "theirs": their_learned,
+                       "theirs_trained": their_trained})
+    xi: dict[str, Any] = {}
+    for side in ("ours", "rllib"):
+        entries = [part["time_to_xi"] for seed in range(1 if quick else XI_SEEDS)
+                   if (part := load(f"results_xi_{side}_s{seed}.json")) and part.get("time_to_xi")]
+        cap = entries[0]["seconds_cap"] if entries else 0.0
+        xi["ours" if side == "ours" else "theirs"] = race_summary([e["seconds_to_xi"] for e in entries], cap)
+    return {"rounds": rounds, "xi": xi}
 
 
 def write_sim_profiles(sim: dict[str, Any] | None) -> None:
@@ -302,14 +366,13 @@ def main() -> int:
         t0 = time.perf_counter()
         code = subprocess.call([str(python), str(HERE / script), *script_args])
         print(f"--- {script}: exit {code}, {time.perf_counter() - t0:.0f} s", flush=True)
-        key = script if script not in parts else f"{script} {script_args[-1]}"
-        parts[key] = code
+        parts[part_key(script, script_args)] = code
     results: dict[str, Any] = {
         "finished_utc": datetime.now(UTC).isoformat(timespec="seconds"), "quick": args.quick,
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
                     "load_average_1min_at_end": os.getloadavg()[0]},
         "parts": parts, "wall_s": round(time.perf_counter() - started, 1),
-        **{key: load(name) for key, name in PARTS.items()},
+        **{key: load(name) for key, name in PARTS.items()}, "race": load_race(args.quick),
     }
     write_sim_profiles(results["sim"])
     write_report(results)
@@ -317,9 +380,8 @@ def main() -> int:
 
 
 PARTS = {"sim": "results_sim.json", "transport": "results_transport.json", "learner": "results_learner.json",
-         "cluster": "results_cluster.json", "cluster_impact": "results_cluster_impact.json",
-         "rllib": "results_rllib.json", "cluster_impact_2": "results_cluster_impact_2.json",
-         "rllib_2": "results_rllib_2.json"}
+         "cluster": "results_cluster.json"}
+"""Parts read by name; the race's (results_race_*, results_xi_*) are read by load_race."""
 
 
 def write_report(results: dict[str, Any]) -> None:
@@ -341,6 +403,7 @@ def report_only() -> int:
         return 1
     results = {key: previous[key] for key in ("finished_utc", "quick", "machine", "parts", "wall_s")}
     results.update({key: load(name) for key, name in PARTS.items()})
+    results["race"] = load_race(bool(previous.get("quick")))
     write_report(results)
     return 0
 
