@@ -26,11 +26,18 @@ from disastervc.services.coordinator.scrape import parse_samples, total
 RESULTS_PATH = Path(__file__).with_name("results_cluster.json")
 
 
+RACE_ALGO_SETTINGS = '[algo]\narchitecture = "paper"\nreward_normalization = false\nnormalize_advantages = false\n'
+"""Our side of the race as APPO can be set: the paper's 3D CNN (the network bench_rllib wraps), and
+neither the running return normalisation nor the advantage normalisation, which APPO has no option for
+(without them IMPACT still reached the race's xi on tiny: 130 s against 103 s with them, one seed each,
+on busy cores)."""
+
+
 def cluster_command(algo: str, actors: int, env_steps: int, scene: str, run_dir: Path) -> list[str]:
-    """The run, on the paper's 3D CNN (the network RLlib's side wraps too; see bench_rllib)."""
+    """The run, with RACE_ALGO_SETTINGS."""
     run_dir.mkdir(parents=True, exist_ok=True)
     config = run_dir.with_name(run_dir.name + ".toml")
-    config.write_text('[algo]\narchitecture = "paper"\n')
+    config.write_text(RACE_ALGO_SETTINGS)
     return [sys.executable, "-m", "disastervc.services.coordinator", "up", "--config", str(config), "--algo", algo,
             "--scene", scene, "--actors", str(actors), "--total-env-steps", str(env_steps), "--run-dir",
             str(run_dir), "--overwrite", "--eval-episodes", "0", "--quiet"]

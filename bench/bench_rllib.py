@@ -28,8 +28,8 @@ The comparison is made fair by construction, set as an RLlib user tuning it for 
   (``--num-learners``);
 * the same machine and the same run as ours (``run_all.py`` alternates the two).
 
-Not matched: our learner divides rewards by a running RMS of returns (``reward_normalization``); APPO
-has no such option, so its rewards are eq 9's. What is counted: every process's CPU seconds (read from
+Matched the other way: our learner's running return normalisation and advantage normalisation have no
+APPO option, so our side of the race runs without them (bench_cluster.RACE_ALGO_SETTINGS). What is counted: every process's CPU seconds (read from
 /proc, the driver and every Ray process), and the circular buffer's puts and gets (instrumented in the
 learner's process) beside RLlib's own counters, so that "trained" is checked to count reuse.
 
