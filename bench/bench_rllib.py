@@ -29,9 +29,11 @@ The comparison is made fair by construction, set as an RLlib user tuning it for 
 * the same machine and the same run as ours (``run_all.py`` alternates the two).
 
 Matched the other way: our learner's running return normalisation and advantage normalisation have no
-APPO option, so our side of the race runs without them (bench_cluster.RACE_ALGO_SETTINGS). What is counted: every process's CPU seconds (read from
-/proc, the driver and every Ray process), and the circular buffer's puts and gets (instrumented in the
-learner's process) beside RLlib's own counters, so that "trained" is checked to count reuse.
+APPO option, so our side of the race runs without them (bench_cluster.RACE_ALGO_SETTINGS).
+
+What is counted: every process's CPU seconds (read from /proc, the driver and every Ray process), and
+the circular buffer's puts and gets (instrumented in the learner's process) beside RLlib's own
+counters, so that "trained" is checked to count reuse.
 
 Run: ``bench/.venv-rllib/bin/python bench/bench_rllib.py [--seconds 120] [--scene city-earthquake]
 [--num-learners 0]``; writes bench/results_rllib.json.
