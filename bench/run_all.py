@@ -69,6 +69,9 @@ def steps(quick: bool) -> list[tuple[str, list[str], Path]]:
                                               "3000" if quick else "80000", "--output", output], py))
         else:
             plan.append(("bench_rllib.py", ["--seconds", "20" if quick else "120", "--output", output], RLLIB_PYTHON))
+    # APPO with its learner in an actor of its own (the rounds have it in the driver)
+    plan.append(("bench_rllib.py", ["--seconds", "20" if quick else "120", "--num-learners", "1", "--output",
+                                    str(HERE / "results_rllib_learners1.json")], RLLIB_PYTHON))
     for seed in range(1 if quick else XI_SEEDS):
         for side in (("ours", "rllib") if seed % 2 == 0 else ("rllib", "ours")):
             output = str(HERE / f"results_xi_{side}_s{seed}.json")
@@ -233,6 +236,12 @@ def race_rows(race: dict[str, Any]) -> list[dict[str, Any]]:
                              "mean of rounds",
                              float(np.mean([o for o, _ in trained])), float(np.mean([t for _, t in trained])),
                              "RLlib APPO", "-", None))
+    if race.get("learners1"):
+        learned, trained = race["learners1"]
+        rows.append(_row("4 end to end", "APPO with num_learners = 1 (a learner actor): env steps/s learned from",
+                         learned, None, "-", "-", None))
+        rows.append(_row("4 end to end", "APPO with num_learners = 1: transitions/s trained", trained, None, "-",
+                         "-", None))
     xi = race.get("xi")
     if xi:
         ours, theirs = xi["ours"], xi["theirs"]
@@ -295,7 +304,9 @@ def load_race(quick: bool) -> dict[str, Any]:
                    if (part := load(f"results_xi_{side}_s{seed}.json")) and part.get("time_to_xi")]
         cap = entries[0]["seconds_cap"] if entries else 0.0
         xi["ours" if side == "ours" else "theirs"] = race_summary([e["seconds_to_xi"] for e in entries], cap)
-    return {"rounds": rounds, "xi": xi}
+    learners1 = load("results_rllib_learners1.json")
+    return {"rounds": rounds, "xi": xi,
+            "learners1": one_definition(learners1.get("throughput")) if learners1 else None}
 
 
 def write_sim_profiles(sim: dict[str, Any] | None) -> None:
