@@ -11,7 +11,7 @@ import shutil
 from pathlib import Path
 
 RUN_FILES = ("config.json", "checkpoints", "tb", "logs", "metrics", "timeline.jsonl", "summary.json",
-             "prometheus_targets.json", "processes.json", "process-config", "chaos.md", "weights.key")
+             "prometheus_targets.json", "processes.json", "process-config", "chaos.md", "weights.key", "episodes")
 """What a run writes into its directory; ``--overwrite`` removes these and nothing else."""
 
 
