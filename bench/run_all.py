@@ -29,7 +29,8 @@ XI_TARGET = 0.2
 """Fixed xi of the time-to-xi race on the tiny scene, under the second reading of the serviced set: about
 2.5x the uniform random policy's 0.079 (50 episodes; its mean over 10 episodes has a spread of about
 0.02) and a quarter of SP (GA)'s 0.819. (The first reading's 0.003 is reached by the untrained policy's
-first episodes.) IMPACT through our cluster reached it in 103 s in one calibration run."""
+first episodes.) IMPACT through our cluster reached it in 103 s in one calibration run on busy cores
+(130 s without return and advantage normalisation, as the race runs it)."""
 
 
 RACE_PAIRS = 4

@@ -13,31 +13,23 @@ Imported by the bench scripts from this folder under both interpreters (the proj
 
 from __future__ import annotations
 
-import json
 import statistics
 from collections import deque
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from disastervc.services.actor.service import read_episode_log
+
 XI_WINDOW = 10
 """Finished episodes the criterion averages over."""
 
 
 def read_episode_lines(paths: Iterable[Path]) -> list[dict[str, Any]]:
-    """Every whole line of the episode logs ``paths`` (a last line cut short by a writer still writing is
-    left for the next read), in time order."""
-    lines = []
-    for path in paths:
-        if not path.exists():
-            continue
-        for text in path.read_text(encoding="utf-8").splitlines():
-            try:
-                line = json.loads(text)
-            except json.JSONDecodeError:
-                continue
-            if isinstance(line, dict) and "time" in line and "xi" in line:
-                lines.append(line)
+    """Every whole line of the episode logs ``paths`` (read_episode_log: a last line cut short by a writer
+    still writing is left for the next read) that has a time and an xi, in time order."""
+    lines = [line for path in paths if path.exists() for line in read_episode_log(path)
+             if isinstance(line, dict) and "time" in line and "xi" in line]
     return sorted(lines, key=lambda line: line["time"])
 
 

@@ -10,8 +10,11 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
+EPISODES_DIR = "episodes"
+"""RUN_DIR/episodes/actorN.jsonl: each local actor's episode log (``dvc-actor --episode-log``), one line per
+finished episode; a remote actor's stays on its host (its metrics still carry the newest episode)."""
 RUN_FILES = ("config.json", "checkpoints", "tb", "logs", "metrics", "timeline.jsonl", "summary.json",
-             "prometheus_targets.json", "processes.json", "process-config", "chaos.md", "weights.key", "episodes")
+             "prometheus_targets.json", "processes.json", "process-config", "chaos.md", "weights.key", EPISODES_DIR)
 """What a run writes into its directory; ``--overwrite`` removes these and nothing else."""
 
 

@@ -128,7 +128,6 @@ class ActorService:
     def run(self, stop, max_env_steps: int | None = None) -> None:  # noqa: ANN001
         log.info("actor %d: %d envs, trajectories to %s, weights from %s", self.actor_id,
                  self.worker.envs.n_envs, self.cluster.trajectories, self.cluster.weights)
-        episode_log = self.episode_log
         try:
             self.wait_for_weights(stop)
             while not stop.is_set() and (max_env_steps is None or self.worker.env_steps < max_env_steps):
@@ -136,7 +135,7 @@ class ActorService:
                 self._take_weights(timeout_ms=0)
                 batch, finished, timing = self.worker.collect()
                 self.m_env_steps.inc(batch.n_transitions)
-                self._record_episodes(finished, episode_log)
+                self._record_episodes(finished)
                 encoded = time.perf_counter()
                 meta = {"actor_id": self.actor_id, "episodes": [_episode_meta(e) for e in finished]}
                 frames = self.peer.encode("trajectory", batch.arrays(), meta)
@@ -155,8 +154,8 @@ class ActorService:
                 self.m_seconds.labels(part="waiting").inc(done - queued)
                 self.m_seconds.labels(part="other").inc(max(encoded - started - timing.env_s - timing.policy_s, 0))
         finally:
-            if episode_log is not None:
-                episode_log.close()
+            if self.episode_log is not None:
+                self.episode_log.close()
             self.sub.close(linger=0)
             # the batches still queued leave for the replay, which reads on while the actors stop; what
             # cannot leave within stop_flush_s (a replay gone) is what summary.json reports as lost
@@ -172,8 +171,8 @@ class ActorService:
             self.m_blocked.inc()
         return False
 
-    def _record_episodes(self, finished: list[FinishedEpisode], episode_log: TextIO | None = None) -> None:
-        now = time.time()
+    def _record_episodes(self, finished: list[FinishedEpisode]) -> None:
+        now, episode_log = time.time(), self.episode_log
         for episode in finished:
             self.m_episodes.inc()
             for name, gauge in self.m_episode.items():

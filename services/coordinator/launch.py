@@ -31,15 +31,13 @@ from disastervc.common.cluster.hosts import (
     process_cluster,
     scrape_address,
 )
+from disastervc.common.training.run_dir import EPISODES_DIR
 from disastervc.common.wire.security import needs_curve
 from disastervc.services.coordinator.supervisor import ProcessSpec
 
 SSH_BASE_OPTIONS = ("-T", "-o", "BatchMode=yes", "-o", "ServerAliveInterval=5", "-o", "ServerAliveCountMax=3")
 """No pty; never prompt (key authentication only); give up on a dead connection within ~15 s."""
 PROCESS_CONFIG_DIR = "process-config"
-EPISODES_DIR = "episodes"
-"""RUN_DIR/episodes/actorN.jsonl: each local actor's episode log (``dvc-actor --episode-log``), one line per
-finished episode; a remote actor's stays on its host (its metrics still carry the newest episode)."""
 FINAL_METRICS_SUFFIX = ".final.prom"
 """RUN_DIR/metrics/NAME.final.prom: a process's metrics as it ended (``--final-metrics``), which the
 coordinator reads into summary.json. On an SSH host the file is on that host's disk: the remote wrapper
