@@ -85,7 +85,7 @@ class SerialTrainer:
         self.workers = []
         for index in range(config.actors):
             policy = ActorPolicy(env.obs_shape, env.n_uvs, env.action_dims, self.algo, device="cpu")
-            self.workers.append(RolloutWorker(self.spec.make_envs(self.spec.envs_per_actor), policy,
+            self.workers.append(RolloutWorker(self.spec.make_envs(self.spec.envs_per_actor, copy=False), policy,
                                               self.algo.unroll_length, seed=config.seed * 1000 + index))
         self.learner = Learner(self.algo, env.obs_shape, env.n_uvs, env.action_dims, device=config.device)
         self.replay = replay_for(self.algo)

@@ -54,7 +54,7 @@ class ActorService:
         self.cluster = cluster
         self.algo, env = run.algo, run.env
         torch.set_num_threads(cluster.actor_threads)
-        envs = run.make_envs(n_envs or run.envs_per_actor)
+        envs = run.make_envs(n_envs or run.envs_per_actor, copy=False)  # the worker copies each step's obs
         self.policy = ActorPolicy(env.obs_shape, env.n_uvs, env.action_dims, self.algo, device="cpu")
         self.worker = RolloutWorker(envs, self.policy, self.algo.unroll_length, seed=train.seed * 1000 + actor_id)
         self.context: zmq.Context = zmq.Context.instance()

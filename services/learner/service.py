@@ -180,7 +180,7 @@ class LearnerService:
         trainer's loop (LocalRounds) with one worker, whose policy takes every update's weights."""
         policy = ActorPolicy(self.obs_shape, self.n_uvs, self.action_dims, self.algo)
         policy.load_weights(*self.latest)
-        worker = RolloutWorker(self.run_spec.make_envs(self.algo.sequences_per_batch), policy,
+        worker = RolloutWorker(self.run_spec.make_envs(self.algo.sequences_per_batch, copy=False), policy,
                                self.algo.unroll_length, seed=self.train.seed)
 
         def update(batch: TrajectoryBatch, first_use: bool) -> dict[str, float]:
