@@ -3,6 +3,7 @@
 import copy
 import dataclasses
 import io
+import os
 import warnings
 
 import numpy as np
@@ -11,7 +12,7 @@ import torch
 
 from disastervc.common.algos.batch import TrajectoryBatch
 from disastervc.common.algos.config import ALGO_NAMES, AlgoConfig, make_algo_config
-from disastervc.common.algos.learner import Learner
+from disastervc.common.algos.learner import Learner, overlaps_target_pass
 from disastervc.common.algos.policy import ActorPolicy
 from disastervc.common.sim import DisasterSimEnv
 from disastervc.common.sim.batched import BatchedDisasterSim
@@ -306,3 +307,40 @@ def test_presets_and_overrides():
 def test_invalid_configs_are_explained(name, overrides, message):
     with pytest.raises(ValueError, match=message):
         make_algo_config(name, **overrides)
+
+
+def test_the_target_pass_in_its_own_thread_gives_the_serial_updates(tiny_envs):
+    envs, obs = tiny_envs
+    learner, policy = make_learner("drl-disastervc", {}, envs)
+    twin = copy.deepcopy(learner)
+    learner.overlap_target_pass, twin.overlap_target_pass = True, False
+    batch = rollout(policy, envs, obs, np.random.default_rng(5))
+    for _ in range(3):  # the target network moves every t_tar = 2 updates
+        assert learner.update(batch).as_dict() == twin.update(batch).as_dict()
+    for (name, ours), theirs in zip(learner.model.state_dict().items(), twin.model.state_dict().values(),
+                                    strict=True):
+        assert torch.equal(ours, theirs), name
+
+
+def test_the_target_pass_overlaps_only_on_a_cpu_with_a_core_beside_the_torch_threads(monkeypatch):
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(os, "cpu_count", lambda: torch.get_num_threads() + 1)
+    assert overlaps_target_pass(cpu, target_network=True)
+    assert not overlaps_target_pass(cpu, target_network=False)  # nothing to overlap
+    assert not overlaps_target_pass(torch.device("cuda"), target_network=True)  # one stream runs both anyway
+    monkeypatch.setattr(os, "cpu_count", lambda: torch.get_num_threads())
+    assert not overlaps_target_pass(cpu, target_network=True)  # every core is in the torch pool already
+    assert not Learner(make_algo_config("impala", **SMALL), (2, 3, 4, 4), 1, (2, 2, 2)).overlap_target_pass
+
+
+def test_rollout_envs_that_hand_out_their_buffer_give_the_same_batches():
+    config = make_algo_config("impact", **SMALL)
+    batches = []
+    for copy_obs in (True, False):
+        envs = BatchedDisasterSim("tiny", n_envs=2, T=4, copy=copy_obs)
+        torch.manual_seed(0)
+        worker = RolloutWorker(envs, ActorPolicy(envs.obs_shape, envs.n_uvs, envs.action_dims, config), 3, seed=0)
+        batches.append([worker.collect()[0] for _ in range(3)])  # across an episode's end (T = 4)
+    for copied, handed in zip(*batches, strict=True):
+        for name, array in copied.arrays().items():
+            np.testing.assert_array_equal(array, handed.arrays()[name], err_msg=name)

@@ -1,15 +1,20 @@
 """The central learner of Algorithm 2 as a pure object: ``update(batch) -> stats``.
 
-No sockets, files or threads: a single-process trainer and the distributed learner service both
-feed it :class:`TrajectoryBatch` es (from an RER or fresh) and publish what it returns.
+No sockets or files: a single-process trainer and the distributed learner service both feed it
+:class:`TrajectoryBatch` es (from an RER or fresh) and publish what it returns. Its one thread is the
+target network's forward pass on a CPU core the learner's torch threads leave free
+(:func:`overlaps_target_pass`).
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import functools
+import os
 import warnings
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Any
 
@@ -90,6 +95,23 @@ def make_optimizer(config: AlgoConfig, parameters: Sequence[nn.Parameter]) -> to
     return torch.optim.Adam(parameters, lr=config.lr)
 
 
+def overlaps_target_pass(device: torch.device, target_network: bool) -> bool:
+    """Whether the target network's forward pass runs beside the online one, in a thread of its own: on a
+    CPU with a core that the learner's torch threads leave free. The two passes read the same batch and
+    neither needs the other's result, and each op runs on its calling thread, so the results are the ones
+    of the serial order, only sooner. A GPU runs both on one stream anyway, and with every core already in
+    the learner's thread pool a second pass would only contend with it. Measured on this project's 2-core
+    machine, full model in a 1-actor cluster, 3 A/B pairs: 443-453 transitions/s against 405-427 serial
+    (+8%); 2 torch threads instead made the learner slower than 1 (514 against 631 transitions/s)."""
+    return target_network and device.type == "cpu" and torch.get_num_threads() < (os.cpu_count() or 1)
+
+
+@functools.cache
+def _target_pass_thread() -> ThreadPoolExecutor:
+    """The process's one thread for target passes (shared, so that a Learner stays copyable)."""
+    return ThreadPoolExecutor(1, "target-pass")
+
+
 class Learner:
     """Online model, optional target copy (policy, value and PC together) and optimizer."""
 
@@ -116,6 +138,7 @@ class Learner:
         self.published_at = 0
         self.entropy_weight = config.entropy_weight_at(0.0)
         """The entropy weight now (``entropy_final_weight``'s schedule; set by :meth:`set_progress`)."""
+        self.overlap_target_pass = overlaps_target_pass(self.device, self.target_model is not None)
 
     # -- Algorithm 2, lines 6-15 -------------------------------------------------------------------------
     def update(self, batch: TrajectoryBatch, first_use: bool = True) -> LearnerStats:
@@ -151,8 +174,14 @@ class Learner:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
         self.model.train()
         prepared = self.model.prepare(obs_flat)  # once for the online and the target network
-        online = self.model(obs_flat, compute_pc=False, prepared=prepared)
-        target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online, prepared)
+        if self.overlap_target_pass:  # both passes at once
+            target_pass = _target_pass_thread().submit(self._target_outputs_with_threads, torch.get_num_threads(),
+                                                       obs_flat, prepared)
+            online = self.model(obs_flat, compute_pc=False, prepared=prepared)
+            target_logits, bootstrap_max_q = target_pass.result()
+        else:
+            online = self.model(obs_flat, compute_pc=False, prepared=prepared)
+            target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online, prepared)
         logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
         values = online.value.reshape(T + 1, B)
         policy_actions = self.layout.policy_actions(data["actions"], self.n_uvs)
@@ -178,12 +207,22 @@ class Learner:
         return losses.LossTerms(policy=terms.policy_loss, value=losses.value_loss(values[:T], terms.value_targets),
                                 entropy=losses.entropy_bonus(logits, self.layout.dims), pixel_control=pc_loss), terms
 
+    def _target_outputs_with_threads(self, threads: int, obs_flat: torch.Tensor, prepared: Any
+                                     ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """:meth:`_target_outputs` in the target-pass thread, with the caller's torch thread count (a
+        new thread starts with torch's default, not the count the process set)."""
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
+        return self._target_outputs(obs_flat, None, prepared)
+
     @torch.no_grad()
-    def _target_outputs(self, obs_flat: torch.Tensor, online: ModelOutput, prepared: Any
+    def _target_outputs(self, obs_flat: torch.Tensor, online: ModelOutput | None, prepared: Any
                         ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """pi_tar's logits (N, U, sum dims) and the PC bootstrap max_a Q (N, U, z, x, y) of every
-        observation: the target network's, or without one the online network's, detached."""
+        observation: the target network's, or without one the online network's, detached (``online`` is
+        read only then). Runs in the target-pass thread where there is one; no_grad is per thread."""
         if self.target_model is None:
+            assert online is not None
             model, logits, hidden = self.model, online.logits.detach(), online.hidden
         else:
             model = self.target_model
