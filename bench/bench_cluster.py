@@ -84,8 +84,16 @@ def process_figures(run_dir: Path, name: str) -> dict:
         wait_s = total(samples, "dvc_learner_wait_seconds_total")
         figures.update({"update_s": update_s, "wait_s": wait_s,
                         "transitions": total(samples, "dvc_learner_transitions_total")})
-        figures["overhead_share"] = max(0.0, figures["cpu_s"] - update_s) / figures["cpu_s"] if figures["cpu_s"] else 0
     return figures
+
+
+def learner_overhead(learner: dict[str, float], wall_s: float) -> float:
+    """The learner's share of its busy wall time spent outside updates: 1 - update / (run wall - waiting
+    for batches), start-up and stop included (so an upper bound). Wall seconds on both sides: the target
+    pass runs in a thread of its own (Learner.overlap_target_pass), so the process's CPU seconds count two
+    threads and (CPU - update) / CPU read 0 where the update overlapped."""
+    busy = wall_s - learner["wait_s"]
+    return max(0.0, busy - learner["update_s"]) / busy if busy > 0 else 0.0
 
 
 def throughput_run(algo: str, actors: int, env_steps: int, scene: str) -> dict[str, Any]:
@@ -98,6 +106,7 @@ def throughput_run(algo: str, actors: int, env_steps: int, scene: str) -> dict[s
         timeline = read_timeline(run_dir)
         buffer = replay_uses(run_dir)
     learner = processes["learner"]
+    learner["overhead_share"] = learner_overhead(learner, summary["wall_s"])
     return {"algo": algo, "actors": actors, "wall_s": summary["wall_s"], "env_steps_sent": summary["env_steps"],
             "consumed_env_steps_per_s": learner["transitions"] / summary["wall_s"], **steady_rates(timeline),
             "updates": summary["updates"], "processes": processes, "buffer": buffer,
@@ -160,7 +169,7 @@ def print_report(results: dict[str, Any]) -> None:
             overhead = f"{figures['overhead_share']:.1%}" if "overhead_share" in figures else "-"
             print(f"{head} | {name:<8} {figures['rss_bytes'] / 2**20:>7,.0f} {figures['cpu_s']:>6.1f} {overhead:>9}")
     print("overhead: actors (encode + other) / (env + policy + encode + other), waiting for the replay left "
-          "out; learner (CPU - update) / CPU. Target: under 10%.")
+          "out; learner 1 - update / (wall - waiting), start-up included. Target: under 10%.")
     if "time_to_xi" in results:
         entry = results["time_to_xi"]
         reached = entry["seconds_to_xi"]

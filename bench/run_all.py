@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from xi_race import race_summary  # bench/, beside this script
+from bench_cluster import learner_overhead  # bench/, beside this script
+from xi_race import race_summary
 
 HERE = Path(__file__).parent
 RLLIB_PYTHON = HERE / ".venv-rllib" / "bin" / "python"
@@ -144,9 +145,16 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
         for run in cluster["runs"]:
             rows.append(_row("5 scaling", f"full model, {run['actors']} actor(s): env steps/s learned from (steady)",
                              run["sampled_env_steps_per_s"], None, "-", "-", None))
+            trained = run.get("trained_env_steps_per_s")
+            if trained is not None:
+                rows.append(_row("5 scaling", f"full model, {run['actors']} actor(s): learner transitions/s in the "
+                                 "cluster (steady, every replayed use)", trained, None, "-", ">= 1,000",
+                                 trained >= 1000))
             rows.append(_row("5 scaling", f"full model, {run['actors']} actor(s): RSS of all processes, MB",
                              run["rss_total_bytes"] / 2**20, None, "-", "-", None))
             for name, figures in run["processes"].items():
+                if name == "learner" and "update_s" in figures:  # one definition for parts old and new
+                    figures["overhead_share"] = learner_overhead(figures, run["wall_s"])
                 if "overhead_share" in figures:
                     rows.append(_row("5 scaling", f"{run['actors']} actor(s): {name} framework overhead",
                                      figures["overhead_share"], None, "-", "< 10%",

@@ -135,3 +135,15 @@ def test_report_only_rebuilds_the_table_from_the_part_files(tmp_path, monkeypatc
     table = (tmp_path / "RESULTS.md").read_text()
     assert "(then)" in table and "| 800 | 400 | RLlib APPO, the same round |" in table
     assert json.loads((tmp_path / "results.json").read_text())["summary"]
+
+
+def test_the_learner_in_the_cluster_is_judged_and_its_overhead_read_in_wall_seconds():
+    # a part recorded before the definition changed: (CPU - update) / CPU, 0 where the target pass overlapped
+    learner = {"cpu_s": 135.0, "update_s": 140.0, "wait_s": 4.0, "overhead_share": 0.0}
+    cluster = {"runs": [{"actors": 2, "wall_s": 164.0, "sampled_env_steps_per_s": 96.0, "rss_total_bytes": 2**30,
+                         "trained_env_steps_per_s": 1020.0, "processes": {"learner": learner}}]}
+    rows = run_all.summary_rows({"machine": {"cpus": 2}, "parts": {}, "cluster": cluster})
+    overhead = row(rows, "learner framework overhead")
+    assert overhead["ours"] == pytest.approx(1 - 140.0 / 160.0)  # 1 - update / (wall - waiting)
+    assert overhead["verdict"] == "MISS"  # 12.5% against < 10%
+    assert row(rows, "learner transitions/s in the cluster")["verdict"] == "ok"  # the in-cluster target
