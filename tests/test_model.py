@@ -134,10 +134,12 @@ def test_permuting_cubes_with_their_coordinates_permutes_the_mhra_output():
     torch.testing.assert_close(out_of_permuted, out[:, permutation], rtol=1e-5, atol=1e-5)
     # the positions are an input: the same cubes at other places give other outputs
     assert not torch.allclose(module.forward_tokens(tokens[:, permutation], positions), out[:, permutation])
-    # the attention really mixes cubes: changing one cube changes the others' outputs
+    # the attention really mixes cubes: changing one cube changes the others' outputs (a new vector, not
+    # a shift of all its channels, which the branch's LayerNorm takes out again, leaving only rounding)
     changed = tokens.clone()
-    changed[:, 0] += 5.0
-    assert not torch.allclose(module.forward_tokens(changed, positions)[:, 1:], out[:, 1:])
+    changed[:, 0] = 3.0 * torch.randn(2, 8)
+    moved = (module.forward_tokens(changed, positions)[:, 1:] - out[:, 1:]).abs().amax()
+    assert moved > 1e-3
     with pytest.raises(ValueError, match="positions must be"):
         module.forward_tokens(tokens, positions[:-1])
 
