@@ -152,9 +152,10 @@ def summary_rows(results: dict[str, Any]) -> list[dict[str, Any]]:
                                  trained >= 1000))
             rows.append(_row("5 scaling", f"full model, {run['actors']} actor(s): RSS of all processes, MB",
                              run["rss_total_bytes"] / 2**20, None, "-", "-", None))
+            learner = run["processes"].get("learner", {})
+            if "update_s" in learner:  # today's definition on parts recorded before it too; results.json keeps it
+                learner["overhead_share"] = learner_overhead(learner, run["wall_s"])
             for name, figures in run["processes"].items():
-                if name == "learner" and "update_s" in figures:  # one definition for parts old and new
-                    figures["overhead_share"] = learner_overhead(figures, run["wall_s"])
                 if "overhead_share" in figures:
                     rows.append(_row("5 scaling", f"{run['actors']} actor(s): {name} framework overhead",
                                      figures["overhead_share"], None, "-", "< 10%",

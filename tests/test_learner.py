@@ -4,6 +4,7 @@ import copy
 import dataclasses
 import io
 import os
+import threading
 import warnings
 
 import numpy as np
@@ -314,9 +315,18 @@ def test_the_target_pass_in_its_own_thread_gives_the_serial_updates(tiny_envs):
     learner, policy = make_learner("drl-disastervc", {}, envs)
     twin = copy.deepcopy(learner)
     learner.overlap_target_pass, twin.overlap_target_pass = True, False
+    passes = []
+    target_outputs = learner._target_outputs
+
+    def recorded(*args):  # noqa: ANN002, ANN202
+        passes.append(threading.current_thread().name)
+        return target_outputs(*args)
+
+    learner._target_outputs = recorded
     batch = rollout(policy, envs, obs, np.random.default_rng(5))
     for _ in range(3):  # the target network moves every t_tar = 2 updates
         assert learner.update(batch).as_dict() == twin.update(batch).as_dict()
+    assert len(passes) == 3 and all(name.startswith("target-pass") for name in passes)  # really beside it
     for (name, ours), theirs in zip(learner.model.state_dict().items(), twin.model.state_dict().values(),
                                     strict=True):
         assert torch.equal(ours, theirs), name

@@ -174,14 +174,11 @@ class Learner:
         obs_flat = data["obs"].reshape((T + 1) * B, *self.obs_shape)
         self.model.train()
         prepared = self.model.prepare(obs_flat)  # once for the online and the target network
-        if self.overlap_target_pass:  # both passes at once
-            target_pass = _target_pass_thread().submit(self._target_outputs_with_threads, torch.get_num_threads(),
-                                                       obs_flat, prepared)
-            online = self.model(obs_flat, compute_pc=False, prepared=prepared)
-            target_logits, bootstrap_max_q = target_pass.result()
-        else:
-            online = self.model(obs_flat, compute_pc=False, prepared=prepared)
-            target_logits, bootstrap_max_q = self._target_outputs(obs_flat, online, prepared)
+        target_pass = _target_pass_thread().submit(self._target_outputs_with_threads, torch.get_num_threads(),
+                                                   obs_flat, prepared) if self.overlap_target_pass else None
+        online = self.model(obs_flat, compute_pc=False, prepared=prepared)  # meanwhile, where it overlaps
+        target_logits, bootstrap_max_q = (target_pass.result() if target_pass is not None
+                                          else self._target_outputs(obs_flat, online, prepared))
         logits = online.logits.reshape(T + 1, B, *online.logits.shape[1:])[:T]
         values = online.value.reshape(T + 1, B)
         policy_actions = self.layout.policy_actions(data["actions"], self.n_uvs)
