@@ -339,14 +339,18 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
         assert width >= 800 and height >= 400 and path.stat().st_size > 20_000, plot
 
 
-def test_parallel_jobs_draw_the_trajectory_pictures_too(tmp_path):
+def test_parallel_jobs_draw_the_trajectory_pictures_and_print_progress_lines(tmp_path):
     # a fresh process, as dvc-experiment is: with --jobs 2 only the workers had registered the learned policies
     out = tmp_path / "main"
     command = Path(sys.executable).parent / "dvc-experiment"
     result = subprocess.run([str(command), "main", "--preset", "smoke", "--out", str(out), "--jobs", "2",
-                             "--seeds", "1"], capture_output=True, text=True, timeout=600)
+                             "--seeds", "1", "--train-progress"], capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-3000:]
     assert "trajectory pictures not drawn" not in result.stdout + result.stderr
+    # no bars from parallel workers, but each training run's labelled line when it ends
+    assert "\r" not in result.stderr
+    assert re.search(r"^\[1/\d+\] DRL-DisasterVC\(3D\) .*: [\d,]+/[\d,]+ env steps \(100%\) \| ", result.stderr,
+                     re.MULTILINE), result.stderr[-3000:]
     drawn = json.loads((out / "results.json").read_text())["trajectories"]
     assert len(drawn) == 2 and drawn[1]["algo"] == "sp-ga" and drawn[0]["algo"] != "sp-ga"
     assert all((out / entry["path"]).is_file() for entry in drawn)

@@ -1,11 +1,12 @@
-"""The progress line: one env-step rate, xi in significant digits, logs above the bar, no overshoot."""
+"""The progress line: one env-step rate, xi in significant digits, logs above the bar, no overshoot;
+labelled lines instead of a bar for runs that share a terminal."""
 
 from __future__ import annotations
 
 import logging
 import sys
 
-from disastervc.common.training.progress import Progress, progress_postfix
+from disastervc.common.training.progress import Progress, ProgressLines, progress_line, progress_postfix
 
 
 def test_the_postfix_has_no_second_rate_and_shows_a_small_xi():
@@ -43,3 +44,32 @@ def test_overshooting_the_budget_keeps_the_percentage(capsys):
         progress.update(1250, 5, 1, {"xi": 0.002})
         assert progress._bar.n == 1000
     assert "100%" in capsys.readouterr().err
+
+
+def test_a_progress_line_has_the_steps_the_rate_and_the_eta():
+    line = progress_line("[2/6] H=4", 120_000, 350_000, 200.0, "ep 5")
+    assert line == "[2/6] H=4: 120,000/350,000 env steps (34%) | 200 steps/s | ETA 19:10 | ep 5"
+    assert progress_line("x", 400, 100, 0.0, "ep 0") == "x: 100/100 env steps (100%) | 0 steps/s | ETA ? | ep 0"
+
+
+def test_lines_mode_writes_labelled_lines_and_no_bar(capsys):
+    with Progress(1000, initial=100, lines=ProgressLines("[1/2] run", every_s=0.0)) as progress:
+        progress.update(300, 1, 0, {})
+        progress.update(600, 2, 1, {"xi": 0.25})
+    err = capsys.readouterr().err
+    assert err.split("\n")[0].startswith("[1/2] run: 300/1,000 env steps (30%) | ")
+    assert err.split("\n")[1].startswith("[1/2] run: 600/1,000 env steps (60%) | ")
+    assert "xi 0.250" in err.split("\n")[1] and err.count("\n") == 2  # nothing left over for the close
+    assert "\r" not in err and "it/s" not in err and "step/s" not in err  # no tqdm bar drawn
+
+
+def test_lines_mode_between_intervals_writes_only_the_last_line_at_the_end(capsys):
+    with Progress(1000, lines=ProgressLines("run", every_s=3600.0)) as progress:
+        for steps in (100, 200, 300):
+            progress.update(steps, 1, 0, {})
+        assert capsys.readouterr().err == ""
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("run: 300/1,000 env steps (30%) | ")
+    with Progress(1000, lines=ProgressLines("quiet", every_s=0.0), enabled=False) as progress:
+        progress.update(500, 1, 0, {})
+    assert capsys.readouterr().err == ""

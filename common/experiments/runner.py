@@ -5,8 +5,9 @@ claims' verdicts), ``report.md`` and the PNG plots into the output folder.
 
 Runs go one after another, or ``jobs`` at a time in worker processes (each with its share of the
 CPU threads). Progress lines say which run of how many is going and an ETA weighted by each run's
-expected cost (:mod:`.budget`). Each finished run is kept in ``partial-results.json`` until the end, so
-``resume`` can go on after an interruption.
+expected cost (:mod:`.budget`); a training run shows its bar, or with ``jobs`` > 1 its own labelled
+line every ``LINE_EVERY_S`` (env steps, steps/s, ETA, the latest metrics). Each finished run is kept
+in ``partial-results.json`` until the end, so ``resume`` can go on after an interruption.
 """
 
 from __future__ import annotations
@@ -44,7 +45,11 @@ from disastervc.common.experiments.results import (
 from disastervc.common.experiments.trajectories import draw_trajectories
 from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.learned_policies import register_learned_policies
+from disastervc.common.training.progress import ProgressLines
 from disastervc.common.training.serial import SerialTrainer
+
+LINE_EVERY_S = 300.0
+"""With ``jobs`` > 1, each training run prints its progress line this often (a bar per run would clash)."""
 
 CURVE_METRICS = ("xi", "zeta")
 """Learning curves kept per learned run: the trainer's ``episode/<metric>`` scalars against env steps."""
@@ -76,7 +81,8 @@ def read_curves(tb_folder: Path) -> dict[str, list[list[float]]]:
     return curves
 
 
-def _train(spec: RunSpec, preset: Preset, device: str, seed: int, show_progress: bool) -> dict[str, Any]:
+def _train(spec: RunSpec, preset: Preset, device: str, seed: int, show_progress: bool | ProgressLines
+           ) -> dict[str, Any]:
     run_dir = Path(spec.run_dir)
     if (run_dir / "config.json").is_file():
         # a previous run in the same folder: its checkpoints and event files would mix into this one
@@ -104,7 +110,7 @@ def _evaluate(spec: RunSpec, preset: Preset, mode: str, seed: int, device: str) 
 
 
 def execute_run(spec: RunSpec, preset: Preset, device: str = "cpu", seed: int = 0,
-                show_progress: bool = False) -> ExperimentRun:
+                show_progress: bool | ProgressLines = False) -> ExperimentRun:
     """Train a learned spec (at ``spec.seed``, else ``seed``) and evaluate it in every mode of
     ``preset.eval_modes``, or evaluate a planner once; every evaluation runs episodes ``seed`` ...
     ``seed + eval_episodes - 1``, so all policies face the same episodes."""
@@ -163,7 +169,7 @@ def _worker_init(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _timed_run(spec: RunSpec, preset: Preset, device: str, seed: int, show_progress: bool
+def _timed_run(spec: RunSpec, preset: Preset, device: str, seed: int, show_progress: bool | ProgressLines
                ) -> tuple[ExperimentRun, float]:
     started = time.perf_counter()
     result = execute_run(spec, preset, device, seed, show_progress)
@@ -198,8 +204,9 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
             futures = {}
             for index, spec in enumerate(specs):
                 progress.starting(index, spec, queued=True)
-                # parallel trainers would draw interleaved bars: the run lines are the progress
-                futures[pool.submit(_timed_run, spec, preset, device, seed, False)] = index
+                # parallel trainers' bars would overwrite each other: each prints a labelled line instead
+                lines = ProgressLines(f"[{index + 1}/{len(specs)}] {spec.describe()}", LINE_EVERY_S) if bars else False
+                futures[pool.submit(_timed_run, spec, preset, device, seed, lines)] = index
             for future in as_completed(futures):
                 index = futures[future]
                 result, run_s = future.result()

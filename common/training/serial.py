@@ -23,7 +23,7 @@ from disastervc.common.training.config import TrainConfig
 from disastervc.common.training.episodes import EpisodeTracker
 from disastervc.common.training.learned_policies import evaluate_actor_policy
 from disastervc.common.training.local_rounds import LocalRounds, replay_for
-from disastervc.common.training.progress import Progress
+from disastervc.common.training.progress import Progress, ProgressLines
 from disastervc.common.training.rollout import RolloutWorker
 from disastervc.common.training.run_spec import ResolvedRun
 from disastervc.common.training.scalars import ScalarWriter, stats_to_dict
@@ -75,7 +75,8 @@ class TrainSummary:
 class SerialTrainer:
     """Runs ``TrainConfig`` to its env-step budget, with checkpoints, TensorBoard and progress."""
 
-    def __init__(self, config: TrainConfig, show_progress: bool = True) -> None:
+    def __init__(self, config: TrainConfig, show_progress: bool | ProgressLines = True) -> None:
+        """``show_progress``: a bar, none, or labelled lines (:class:`ProgressLines`)."""
         self.config = config
         self.run_dir = Path(config.run_dir)
         self.spec = ResolvedRun.resolve(config)
@@ -121,7 +122,8 @@ class SerialTrainer:
         (self.run_dir / "config.json").write_text(json.dumps(self.spec.config_record(), indent=1) + "\n")
         started = time.perf_counter()
         with ScalarWriter(self.run_dir / "tb") as scalars, Progress(
-                self.config.total_env_steps, initial=self.env_steps, enabled=self.show_progress) as progress:
+                self.config.total_env_steps, initial=self.env_steps, enabled=bool(self.show_progress),
+                lines=self.show_progress if isinstance(self.show_progress, ProgressLines) else None) as progress:
             cut_short = self._train_until(stop, scalars, progress)
             stopped_by = (stop.signal_name or "signal") if stop is not None and stop.is_set() else "budget"
             log.info("%s at %d env steps: checkpoint %s", stopped_by, self.env_steps, self._final_checkpoint())
