@@ -13,7 +13,7 @@ from click.testing import CliRunner
 
 from disastervc.common.evaluation import METRIC_NAMES
 from disastervc.common.experiments.budget import TWO_HOURS_S, estimate, run_cost_s
-from disastervc.common.experiments.claims import FAILS, HOLDS, UNRESOLVED, check_claims
+from disastervc.common.experiments.claims import FAILS, HOLDS, UNRESOLVED, check_claims, single_outcome_rows
 from disastervc.common.experiments.plans import PLANS, RunSpec, expand_seeds, heads_bk_cells
 from disastervc.common.experiments.presets import CPU, EXPERIMENTS, PAPER, PRESETS, SMOKE
 from disastervc.common.experiments.ranking import resolved_ranks
@@ -166,6 +166,28 @@ def test_heads_and_bk_claims():
     short = check_claims(_heads_bk({(4, 1): 1.0, (4, 3): 1.4}))
     bk = next(check for check in short if check.claim.startswith("xi rises"))
     assert bk.verdict == UNRESOLVED and "not run: a b_K above 3" in bk.why
+
+
+def test_a_single_outcome_row_does_not_resolve_a_claim():
+    # one seed, and greedy actions on a fixed scene gave the same result in every episode: a point interval
+    peaked = {(4, 1): 1.0, (4, 2): 1.2, (4, 3): 1.4, (4, 4): 1.1, (1, 3): 1.0, (16, 3): 1.3}
+    runs = []
+    for (heads, b_k), xi in peaked.items():
+        setting = {"P": 250, "U": 2, "snr0": 15.0, "H": heads, "b_K": b_k}
+        runs += _row(f"H={heads}, b_K={b_k}", "drl-disastervc", setting, {"xi": xi}, seeds=1, experiment="heads-bk")
+    for run in runs:
+        run.evaluations["greedy"] = Evaluation(mode="greedy", wall_s=0.0, episodes={
+            metric: [values[0]] * len(values) for metric, values in run.evaluations["greedy"].episodes.items()})
+    result = _result("heads-bk", runs)
+    assert single_outcome_rows(result, "greedy") == [f"H={h}, b_K={b}" for h, b in peaked]
+    assert single_outcome_rows(result, "sampled") == []
+    checks = {(check.claim, check.mode): check for check in check_claims(result)}
+    greedy = checks[("H = 4 is best (read at b_K = 3)", "greedy")]
+    assert greedy.verdict == UNRESOLVED
+    assert greedy.why.startswith("would be 'holds' by the intervals, but H=4, b_K=1; H=4, b_K=2; ")
+    assert "resolved for: over H=1, over H=16" in greedy.why
+    assert checks[("H = 4 is best (read at b_K = 3)", "sampled")].verdict == HOLDS
+    assert checks[("xi rises with b_K up to 3 then drops (read at H = 4)", "sampled")].verdict == HOLDS
 
 
 def _sweep(experiment: str, variable: str, values: dict[float, dict[str, dict[str, float]]],

@@ -7,7 +7,9 @@ Each claim gets a verdict per evaluation mode of the learned rows (``sampled``, 
 * ``does not hold``: one of its comparisons is resolved the other way, or the quoted number lies
   outside our interval at the paper's setting;
 * ``not resolved``: some interval overlaps another (this budget cannot tell them apart), or the
-  experiment did not run the setting the claim is about (the reason says which).
+  experiment did not run the setting the claim is about (the reason says which), or a learned row of
+  that mode is a single outcome: one training seed and the same result in every episode (greedy
+  actions on a fixed scene are deterministic), whose point interval says nothing of the spread.
 
 An ordering claim ("beats", "0.54 vs 0.48") is checked at whatever P, U, snr0 and T were run (it is
 qualitative); a quoted value only at the paper's P, U, snr0 and T = 400.
@@ -288,9 +290,27 @@ def _flatten(checks: Iterable[ClaimCheck | list[ClaimCheck]]) -> list[ClaimCheck
     return out
 
 
+def single_outcome_rows(result: ExperimentResult, mode: str) -> list[str]:
+    """Labels of the learned rows whose ``mode`` is one outcome: one training seed, and every episode
+    the same in every metric, so their interval is a point that separates from anything."""
+    labels = [row.label for row in result.rows if row.learned and len(row.runs) == 1 and mode in row.modes
+              and all(len(set(values)) == 1 for values in row.runs[0].evaluations[mode].episodes.values())]
+    return list(dict.fromkeys(labels))
+
+
+def _unless_single_outcomes(check: ClaimCheck, result: ExperimentResult) -> ClaimCheck:
+    single = single_outcome_rows(result, check.mode)
+    if not single or check.verdict == UNRESOLVED:
+        return check
+    return replace(check, verdict=UNRESOLVED, why=(
+        f"would be '{check.verdict}' by the intervals, but {'; '.join(single)} had one training seed and the "
+        f"same outcome in every {check.mode} episode: one policy's result, no spread to compare. {check.why}"))
+
+
 def check_claims(result: ExperimentResult) -> list[ClaimCheck]:
     """Every claim of ``result.experiment`` in every evaluation mode, claim by claim; where the task was not
     the paper's (its T, its city), each reason says so."""
     caveat = _task_caveat(result)
     checks = _flatten(check(result, mode) for check in CLAIMS[result.experiment] for mode in result.modes)
+    checks = [_unless_single_outcomes(check, result) for check in checks]
     return [replace(check, why=check.why + caveat) for check in checks]
