@@ -17,6 +17,7 @@ from disastervc.common.experiments.claims import FAILS, HOLDS, UNRESOLVED, check
 from disastervc.common.experiments.plans import PLANS, RunSpec, expand_seeds, heads_bk_cells
 from disastervc.common.experiments.presets import CPU, EXPERIMENTS, PAPER, PRESETS, SMOKE
 from disastervc.common.experiments.ranking import resolved_ranks
+from disastervc.common.experiments.report import render_report
 from disastervc.common.experiments.results import (
     Evaluation,
     ExperimentResult,
@@ -168,7 +169,7 @@ def test_heads_and_bk_claims():
     assert bk.verdict == UNRESOLVED and "not run: a b_K above 3" in bk.why
 
 
-def test_a_single_outcome_row_does_not_resolve_a_claim():
+def test_a_single_outcome_row_does_not_resolve_a_claim_nor_rank_unremarked(tmp_path):
     # one seed, and greedy actions on a fixed scene gave the same result in every episode: a point interval
     peaked = {(4, 1): 1.0, (4, 2): 1.2, (4, 3): 1.4, (4, 4): 1.1, (1, 3): 1.0, (16, 3): 1.3}
     runs = []
@@ -179,8 +180,8 @@ def test_a_single_outcome_row_does_not_resolve_a_claim():
         run.evaluations["greedy"] = Evaluation(mode="greedy", wall_s=0.0, episodes={
             metric: [values[0]] * len(values) for metric, values in run.evaluations["greedy"].episodes.items()})
     result = _result("heads-bk", runs)
-    assert single_outcome_rows(result, "greedy") == [f"H={h}, b_K={b}" for h, b in peaked]
-    assert single_outcome_rows(result, "sampled") == []
+    assert single_outcome_rows(result.rows, "greedy") == [f"H={h}, b_K={b}" for h, b in peaked]
+    assert single_outcome_rows(result.rows, "sampled") == []
     checks = {(check.claim, check.mode): check for check in check_claims(result)}
     greedy = checks[("H = 4 is best (read at b_K = 3)", "greedy")]
     assert greedy.verdict == UNRESOLVED
@@ -188,6 +189,9 @@ def test_a_single_outcome_row_does_not_resolve_a_claim():
     assert "resolved for: over H=1, over H=16" in greedy.why
     assert checks[("H = 4 is best (read at b_K = 3)", "sampled")].verdict == HOLDS
     assert checks[("xi rises with b_K up to 3 then drops (read at H = 4)", "sampled")].verdict == HOLDS
+    report = render_report(result, [], tmp_path)
+    assert report.count("one training seed and the same outcome in every greedy episode, so their intervals") == 1
+    assert "every sampled episode, so" not in report
 
 
 def _sweep(experiment: str, variable: str, values: dict[float, dict[str, dict[str, float]]],

@@ -290,16 +290,16 @@ def _flatten(checks: Iterable[ClaimCheck | list[ClaimCheck]]) -> list[ClaimCheck
     return out
 
 
-def single_outcome_rows(result: ExperimentResult, mode: str) -> list[str]:
+def single_outcome_rows(rows: Iterable[Row], mode: str) -> list[str]:
     """Labels of the learned rows whose ``mode`` is one outcome: one training seed, and every episode
     the same in every metric, so their interval is a point that separates from anything."""
-    labels = [row.label for row in result.rows if row.learned and len(row.runs) == 1 and mode in row.modes
+    labels = [row.label for row in rows if row.learned and len(row.runs) == 1 and mode in row.modes
               and all(len(set(values)) == 1 for values in row.runs[0].evaluations[mode].episodes.values())]
     return list(dict.fromkeys(labels))
 
 
 def _unless_single_outcomes(check: ClaimCheck, result: ExperimentResult) -> ClaimCheck:
-    single = single_outcome_rows(result, check.mode)
+    single = single_outcome_rows(result.rows, check.mode)
     if not single or check.verdict == UNRESOLVED:
         return check
     return replace(check, verdict=UNRESOLVED, why=(

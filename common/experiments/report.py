@@ -9,7 +9,7 @@ from pathlib import Path
 
 from disastervc.common.evaluation.report import METRIC_LABELS, format_number, markdown_table
 from disastervc.common.experiments.budget import estimate
-from disastervc.common.experiments.claims import check_claims, format_interval
+from disastervc.common.experiments.claims import check_claims, format_interval, single_outcome_rows
 from disastervc.common.experiments.plans import DISPLAY_NAMES
 from disastervc.common.experiments.ranking import ranking_lines
 from disastervc.common.experiments.reference import (
@@ -151,6 +151,11 @@ def _rankings(result: ExperimentResult, rows: list[Row], title: str) -> list[str
     lines = [f"### {title}", ""]
     for mode in result.modes:
         lines += [f"xi, {MODE_TEXT[mode]}:", "", *ranking_lines(rows, mode, "xi"), ""]
+        single = single_outcome_rows(rows, mode)
+        if single:
+            lines += [f"{'; '.join(single)}: one training seed and the same outcome in every {mode} episode, so "
+                      "their intervals are points and these ranks compare single roll-outs; the claims below do "
+                      "not count them as resolved.", ""]
     return lines
 
 
