@@ -152,9 +152,11 @@ def test_sweep_report_fills_in_the_paper_where_the_setting_matches(tmp_path):
     kappa = next(row for row in report.splitlines() if row.startswith("| P=475, U=2, snr0=15 | kappa"))
     assert "0.840" in kappa and "0.500 [0.500, 0.500]" in kappa
     assert NOT_RUN not in report  # every quoted point is at a setting we ran
-    # the claim about P = 475 is read at the paper's T from the scene: 2.475 is outside 2.07
+    # the claim about P = 475 is read at the paper's T from the scene: 2.475 is outside 2.07; but every episode
+    # of this one-seed row is the same, so the verdict is withheld and says what it would have been
     claim = next(row for row in report.splitlines() if row.startswith("| xi(P = 475) = 2.07"))
-    assert "**does not hold**" in claim and "xi, kappa outside our interval" in claim
+    assert "**not resolved**" in claim and "would be 'does not hold' by the intervals" in claim
+    assert "xi, kappa outside our interval" in claim
 
 
 def test_a_report_states_the_scenes_episode_length_where_the_preset_sets_none(tmp_path):
