@@ -7,12 +7,15 @@ Runs go one after another, or ``jobs`` at a time in worker processes (each with 
 CPU threads). Progress lines say which run of how many is going and an ETA weighted by each run's
 expected cost (:mod:`.budget`); a training run shows its bar, or with ``jobs`` > 1 its own labelled
 line every ``LINE_EVERY_S`` (env steps, steps/s, ETA, the latest metrics). Each finished run is kept
-in ``partial-results.json`` until the end, so ``resume`` can go on after an interruption.
+in ``partial-results.json`` until the end, so ``resume`` can go on after an interruption. An
+interruption (Ctrl-C, or SIGTERM, which ``dvc-experiment`` turns into one) cancels the queued runs and
+ends the workers' runs in flight, so the command stops within seconds.
 """
 
 from __future__ import annotations
 
 import json
+import multiprocessing
 import os
 import platform
 import shutil
@@ -50,6 +53,8 @@ from disastervc.common.training.serial import SerialTrainer
 
 LINE_EVERY_S = 300.0
 """With ``jobs`` > 1, each training run prints its progress line this often (a bar per run would clash)."""
+WORKER_STOP_S = 10.0
+"""With ``jobs`` > 1, how long an interrupted plan's workers get to end after SIGTERM before SIGKILL."""
 
 CURVE_METRICS = ("xi", "zeta")
 """Learning curves kept per learned run: the trainer's ``episode/<metric>`` scalars against env steps."""
@@ -199,8 +204,9 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
                 on_result(result)
     else:
         threads = max(1, (os.cpu_count() or 1) // jobs)
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init,
-                                 initargs=(threads,)) as pool:
+        pool = ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn"), initializer=_worker_init,
+                                   initargs=(threads,))
+        try:
             futures = {}
             for index, spec in enumerate(specs):
                 progress.starting(index, spec, queued=True)
@@ -214,7 +220,28 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
                 progress.finished(index, result, run_s)
                 if on_result is not None:
                     on_result(result)
+        except BaseException:
+            # Ctrl-C, or SIGTERM turned into KeyboardInterrupt, reaches only this process: leaving the pool
+            # normally would wait for the runs in flight and then start the queued ones
+            _stop_workers(pool)
+            raise
+        pool.shutdown()
     return [result for result in results if result is not None]
+
+
+def _stop_workers(pool: ProcessPoolExecutor, timeout_s: float = WORKER_STOP_S) -> None:
+    """Cancel the queued runs and end the workers' runs in flight: SIGTERM to each worker process, then
+    SIGKILL to one still alive after ``timeout_s``."""
+    pool.shutdown(wait=False, cancel_futures=True)
+    workers = multiprocessing.active_children()
+    for worker in workers:
+        worker.terminate()
+    deadline = time.monotonic() + timeout_s
+    for worker in workers:
+        worker.join(max(deadline - time.monotonic(), 0.0))
+        if worker.is_alive():
+            worker.kill()
+            worker.join(timeout_s)
 
 
 def describe_plan(experiment: str, preset: Preset, seed: int = 0) -> list[str]:
