@@ -1,15 +1,23 @@
 """The shell every service process shares: stop on SIGTERM / SIGINT, logging, the /metrics endpoint,
-and the resolved configuration from ``--config`` plus flags."""
+and the resolved configuration from ``--config`` plus flags.
+
+A service started by ``dvc-cluster up`` on the coordinator's host also watches its coordinator
+(:func:`watch_coordinator`): PR_SET_PDEATHSIG sends it SIGTERM when the coordinator dies, and the watch
+makes sure that such a stop ends the process within ``ORPHAN_EXIT_S``, even where its shutdown hangs.
+"""
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import faulthandler
 import logging
 import os
 import re
 import signal
+import sys
 import threading
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,6 +36,13 @@ from disastervc.common.training.settings import resolve_train_config
 
 EXIT_NO_WEIGHTS = 3
 """An actor that got no weights within ``weights_wait_s`` exits with this."""
+COORDINATOR_PID_ENV = "DVC_COORDINATOR_PID"
+"""Set by the coordinator on each child it starts on its own host: the pid the service is to outlive by
+at most ``ORPHAN_EXIT_S`` (see :func:`watch_coordinator`)."""
+ORPHAN_EXIT_S = 8.0
+"""How long a service may go on once its coordinator is gone (the contract of ``dvc-cluster chaos
+--kill coordinator``: no service alive 10 s after a kill -9 of it)."""
+PARENT_POLL_S = 0.5
 
 
 @dataclass
@@ -84,10 +99,12 @@ class StopSignal:
         self.second_interrupts = second_interrupts
 
     def install(self) -> StopSignal:
+        """The handlers; in a process started by a coordinator, also the watch of it."""
         for number in (signal.SIGTERM, signal.SIGINT):
             signal.signal(number, self._handle)
         if signal.getsignal(signal.SIGHUP) is not signal.SIG_IGN:
             signal.signal(signal.SIGHUP, self._handle)
+        watch_coordinator(self)
         return self
 
     def _handle(self, number: int, _frame: object) -> None:
@@ -108,6 +125,35 @@ class StopSignal:
 
     def wait(self, seconds: float) -> bool:
         return self._event.wait(seconds)
+
+
+def watch_coordinator(stop: StopSignal) -> bool:
+    """In a process whose parent is the coordinator named by ``$DVC_COORDINATOR_PID``: a daemon thread
+    that, once the coordinator is gone (this process was re-parented), sets ``stop`` and arms faulthandler
+    to write every thread's traceback to stderr (the service's log) and exit with status 1 if the process
+    still runs ``ORPHAN_EXIT_S`` later. The SIGTERM of PR_SET_PDEATHSIG asks for the same stop; this makes
+    it hold when the shutdown hangs, and the traceback says where. faulthandler's timer runs outside the
+    interpreter, so it fires even while the main thread is blocked in a call.
+
+    The variable is removed from the environment, so the service's own children do not watch. False
+    (nothing watched) without it, or where the parent is another process (a wrapper)."""
+    value = os.environ.pop(COORDINATOR_PID_ENV, None)
+    if value is None or not value.isdigit() or os.getppid() != int(value):
+        return False
+    coordinator = int(value)
+
+    def watch() -> None:
+        while os.getppid() == coordinator:
+            time.sleep(PARENT_POLL_S)
+        stop.set()
+        with contextlib.suppress(OSError):
+            os.write(2, f"\nthe coordinator (pid {coordinator}) is gone: stopping; a process still running "
+                        f"{ORPHAN_EXIT_S:g} s from now is ended\n".encode())
+        stream = sys.stderr if sys.stderr is not None else sys.__stderr__
+        faulthandler.dump_traceback_later(ORPHAN_EXIT_S, exit=True, file=stream)
+
+    threading.Thread(target=watch, name="coordinator-watch", daemon=True).start()
+    return True
 
 
 class DrainRequest:

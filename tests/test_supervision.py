@@ -18,6 +18,13 @@ from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.training.summary import TRANSPORT_KEYS
 from disastervc.services.coordinator.scrape import ClusterView
 from disastervc.services.coordinator.supervisor import ProcessSpec, StallWatchdog, Supervisor
+from disastervc.services.runtime import (
+    COORDINATOR_PID_ENV,
+    ORPHAN_EXIT_S,
+    PARENT_POLL_S,
+    StopSignal,
+    watch_coordinator,
+)
 
 COORDINATOR = """
 import sys
@@ -26,7 +33,7 @@ from disastervc.services.coordinator.supervisor import ProcessSpec, Supervisor
 from disastervc.services.runtime import StopSignal
 
 folder = Path(sys.argv[1])
-sleeper = (sys.executable, "-c", "import time; time.sleep(120)")
+sleeper = (sys.executable, "-c", sys.argv[2] if len(sys.argv) > 2 else "import time; time.sleep(120)")
 specs = [ProcessSpec(name, service, sleeper, folder / f"{name}.stdout", 0)
          for name, service in (("replay", "replay"), ("actor0", "actor"))]
 stop = StopSignal().install()
@@ -68,12 +75,26 @@ def wait_for(predicate, seconds: float) -> bool:
     return predicate()
 
 
+STUBBORN_SERVICE = """
+import time
+from disastervc.services.runtime import StopSignal
+stop = StopSignal().install()  # SIGTERM now only asks for a stop, which this process never reads
+print("up", flush=True)
+while True:
+    time.sleep(0.1)
+"""
+
+
 @pytest.fixture
-def coordinator(tmp_path: Path):
-    """A coordinator process supervising a replay and an actor (sleepers); yields it and their pids."""
+def coordinator(tmp_path: Path, request):
+    """A coordinator process supervising a replay and an actor (sleepers, or the code of the test's
+    ``children`` mark); yields it and their pids."""
     script = tmp_path / "coordinator.py"
     script.write_text(COORDINATOR)
-    process = subprocess.Popen([sys.executable, str(script), str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    marker = request.node.get_closest_marker("children")
+    code = [marker.args[0]] if marker else []
+    process = subprocess.Popen([sys.executable, str(script), str(tmp_path), *code], stdout=subprocess.PIPE,
+                               text=True)
     pid_file = tmp_path / "processes.json"
     children: list[int] = []
     try:
@@ -93,6 +114,40 @@ def test_children_die_when_the_coordinator_is_killed(coordinator):
     process.kill()  # kill -9: no handler runs, no cleanup
     process.wait(timeout=30)
     assert wait_for(lambda: not any(alive(pid) for pid in children), 20), "children outlived their coordinator"
+
+
+@pytest.mark.children(STUBBORN_SERVICE)
+def test_a_service_whose_stop_hangs_is_ended_within_the_orphan_deadline(coordinator, tmp_path: Path):
+    """The children take SIGTERM as a stop request and never stop: the watch of their coordinator ends
+    them within ORPHAN_EXIT_S of its kill -9, and their logs say why and where they were."""
+    process, children = coordinator
+    assert wait_for(lambda: all("up" in (tmp_path / f"{name}.stdout").read_text() for name in ("replay", "actor0")),
+                    60)
+    process.kill()
+    process.wait(timeout=30)
+    killed = time.monotonic()
+    assert wait_for(lambda: not any(alive(pid) for pid in children), ORPHAN_EXIT_S + 5), \
+        "a stuck service outlived its coordinator"
+    assert time.monotonic() - killed >= ORPHAN_EXIT_S - 1  # the stop was asked for first, then waited for
+    for name in ("replay", "actor0"):
+        text = (tmp_path / f"{name}.stdout").read_text()
+        assert f"the coordinator (pid {process.pid}) is gone: stopping" in text
+        assert "Timeout (0:00:08)!" in text and "most recent call first" in text  # faulthandler's dump
+
+
+def test_the_coordinator_watch_is_only_for_a_child_of_the_named_coordinator(monkeypatch):
+    stop = StopSignal()
+    monkeypatch.delenv(COORDINATOR_PID_ENV, raising=False)
+    assert not watch_coordinator(stop)
+    monkeypatch.setenv(COORDINATOR_PID_ENV, str(os.getppid() + 1))  # started through a wrapper
+    assert not watch_coordinator(stop) and COORDINATOR_PID_ENV not in os.environ  # not passed on either
+    monkeypatch.setenv(COORDINATOR_PID_ENV, "not-a-pid")
+    assert not watch_coordinator(stop)
+    monkeypatch.setenv(COORDINATOR_PID_ENV, str(os.getppid()))
+    assert watch_coordinator(stop) and COORDINATOR_PID_ENV not in os.environ
+    assert not stop.is_set()  # the parent lives
+    time.sleep(2 * PARENT_POLL_S)
+    assert not stop.is_set()
 
 
 def test_sighup_stops_the_coordinator_like_sigterm(coordinator):
@@ -167,9 +222,23 @@ def test_kill_9_of_a_training_coordinator_leaves_no_service_running(tmp_path: Pa
                         and "weights version" in (run_dir / "logs" / "actor0.log").read_text(), 120)
         coordinator.kill()
         coordinator.wait(timeout=30)
-        assert wait_for(lambda: not any(alive(pid) for pid in services), 30), "services outlived the coordinator"
+        assert wait_for(lambda: not any(alive(pid) for pid in services), 30), survivors(run_dir, services)
     finally:
         reap(coordinator, services)
+
+
+def survivors(run_dir: Path, pids: list[int]) -> str:
+    """Which services outlived the coordinator, their process state and the end of their logs."""
+    names = {entry["pid"]: name for name, entry in json.loads((run_dir / "processes.json").read_text()).items()}
+    lines = ["services outlived the coordinator:"]
+    for pid in pids:
+        if alive(pid):
+            name = names.get(pid, "?")
+            status = [line for line in Path(f"/proc/{pid}/status").read_text().splitlines()
+                      if line.startswith(("State", "SigBlk", "SigCgt", "PPid"))]
+            log = run_dir / "logs" / f"{name}.log"
+            lines += [f"{name} (pid {pid}): {'; '.join(status)}", log.read_text()[-2000:] if log.is_file() else ""]
+    return "\n".join(lines)
 
 
 def scrape(**counters: float) -> dict:

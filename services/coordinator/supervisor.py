@@ -11,8 +11,10 @@ local ssh closes that stdin, and the wrapper then stops the remote process too.
 
 Children die with the coordinator: each asks the kernel (Linux ``PR_SET_PDEATHSIG``) for a SIGTERM
 when the coordinator goes, however it goes (kill -9 included), so no service is left running under
-PID 1. A replay or learner that exits while the run goes on, even with status 0 (a SIGTERM from
-someone else), is restarted like a crashed one; only an actor may finish on its own.
+PID 1; a local service also watches the coordinator's pid (``$DVC_COORDINATOR_PID``), which ends it
+within ``ORPHAN_EXIT_S`` of the coordinator's death should its shutdown hang. A replay or learner
+that exits while the run goes on, even with status 0 (a SIGTERM from someone else), is restarted like a
+crashed one; only an actor may finish on its own.
 """
 
 from __future__ import annotations
@@ -29,6 +31,8 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+
+from disastervc.services.runtime import COORDINATOR_PID_ENV
 
 log = logging.getLogger(__name__)
 REMOTE_KILL_WAIT_S = 2.0
@@ -143,12 +147,22 @@ class Supervisor:
             managed.popen = subprocess.Popen(argv, stdout=log_file, stderr=subprocess.STDOUT,
                                              stdin=subprocess.PIPE if spec.remote else subprocess.DEVNULL,
                                              start_new_session=True, cwd=spec.cwd, preexec_fn=self._arm_child,
-                                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
+                                             env=self._environment(spec))
         managed.restart_at = None
         managed.pids.append(managed.popen.pid)
         where = f" on {spec.remote} via ssh" if spec.remote else ""
         log.info("started %s%s (pid %d): log %s", spec.name, where, managed.popen.pid, spec.log_path)
         self._write_pids()
+
+    @staticmethod
+    def _environment(spec: ProcessSpec) -> dict[str, str]:
+        """The child's environment: unbuffered output, and for a local process this coordinator's pid,
+        which the service watches (:func:`~disastervc.services.runtime.watch_coordinator`)."""
+        environment = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        environment.pop(COORDINATOR_PID_ENV, None)
+        if spec.remote is None:
+            environment[COORDINATOR_PID_ENV] = str(os.getpid())
+        return environment
 
     def _write_pids(self) -> None:
         """RUN_DIR/processes.json: the live pid of every process (for operators and fault injection)."""
