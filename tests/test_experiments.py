@@ -5,6 +5,7 @@ the claims and the budget are tested without training in tests/test_experiment_s
 from __future__ import annotations
 
 import json
+import math
 import os
 import re
 import signal
@@ -44,6 +45,7 @@ from disastervc.common.experiments.runner import (
     Evaluation,
     ExperimentResult,
     ExperimentRun,
+    ProgressLog,
     execute_plan,
     load_results,
     machine_info,
@@ -411,3 +413,24 @@ def test_sigterm_stops_parallel_jobs_within_seconds_and_ends_the_workers(tmp_pat
             if _running(pid):
                 os.kill(pid, signal.SIGKILL)
         stderr.close()
+
+
+def test_the_eta_counts_what_parallel_workers_have_already_put_into_the_runs_in_flight():
+    # four runs expected at 100 s each that take 200 s: two workers finish the first pair at t = 200 s
+    # and the second at 400 s (the old ETA, elapsed x remaining / done, said 600 s at the first); one
+    # worker finishes one every 200 s
+    two = ProgressLog([], _preset(), lambda line: None, jobs=2)
+    two.costs = [100.0] * 4
+    assert math.isnan(two.eta_s(10.0))  # nothing finished: no pace yet
+    two.done, two.done_cost, two.done_s = 1, 100.0, 200.0
+    assert two.eta_s(200.0) == pytest.approx(200.0)  # the other run of the pair is done too, one pair to go
+    two.done, two.done_cost, two.done_s = 2, 200.0, 400.0
+    assert two.eta_s(200.0) == pytest.approx(200.0)
+    two.done, two.done_cost, two.done_s = 3, 300.0, 600.0
+    assert two.eta_s(400.0) == pytest.approx(0.0)  # the last run ends with it
+    one = ProgressLog([], _preset(), lambda line: None, jobs=1)
+    one.costs = [100.0] * 4
+    one.done, one.done_cost, one.done_s = 1, 100.0, 200.0
+    assert one.eta_s(200.0) == pytest.approx(600.0)
+    one.done, one.done_cost, one.done_s = 4, 400.0, 800.0
+    assert one.eta_s(800.0) == 0.0

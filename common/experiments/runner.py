@@ -137,11 +137,16 @@ def estimated_cost_s(spec: RunSpec, preset: Preset) -> float:
 
 
 class ProgressLog:
-    """``[i/n] what ... done in Xs | elapsed | ETA`` lines; the ETA scales elapsed time by expected cost."""
+    """``[i/n] what ... done in Xs | elapsed | ETA`` lines (i counts finished runs). The ETA scales the
+    expected cost still to run (:mod:`.budget`) by how the finished runs' times compared with theirs; with
+    ``jobs`` workers it divides by ``jobs`` and takes off the time the workers have already put into the
+    runs in flight (the workers' time not spent on finished runs)."""
 
-    def __init__(self, specs: list[RunSpec], preset: Preset, log: Callable[[str], None]) -> None:
+    def __init__(self, specs: list[RunSpec], preset: Preset, log: Callable[[str], None], jobs: int = 1) -> None:
         self.costs = [estimated_cost_s(spec, preset) for spec in specs]
+        self.jobs = max(1, jobs)
         self.done_cost = 0.0
+        self.done_s = 0.0
         self.done = 0
         self.started = time.perf_counter()
         self.log = log
@@ -154,12 +159,23 @@ class ProgressLog:
     def finished(self, index: int, result: ExperimentRun, run_s: float) -> None:
         self.done += 1
         self.done_cost += self.costs[index]
+        self.done_s += run_s
         elapsed = time.perf_counter() - self.started
-        remaining = sum(self.costs) - self.done_cost
-        eta = elapsed * remaining / self.done_cost if self.done_cost > 0 else float("nan")
+        eta = self.eta_s(elapsed)
         xi = result.metrics["xi"]
         self.log(f"[{self.done}/{len(self.costs)}] done {result.spec.describe()} in {run_s:.1f} s: "
                  f"xi {xi['mean']:.4g} ± {xi['std']:.2g} | elapsed {_clock(elapsed)} | ETA {_clock(eta)}")
+
+    def eta_s(self, elapsed: float) -> float:
+        """Seconds still to go, ``elapsed`` seconds in (NaN before anything with a cost has finished)."""
+        if self.done_cost <= 0:
+            return float("nan")
+        remaining = sum(self.costs) - self.done_cost
+        if remaining <= 0:
+            return 0.0
+        work_s = remaining * self.done_s / self.done_cost  # worker-seconds, at the pace seen so far
+        in_flight_s = max(self.jobs * elapsed - self.done_s, 0.0) if self.jobs > 1 else 0.0
+        return max(work_s - in_flight_s, 0.0) / self.jobs
 
 
 def _clock(seconds: float) -> str:
@@ -191,7 +207,7 @@ def execute_plan(specs: list[RunSpec], preset: Preset, device: str = "cpu", seed
     """Every run of ``specs``, in order (``jobs`` > 1: in that many spawned worker processes);
     ``on_result`` is called with each run as it finishes (in this process)."""
     log = log or _stderr_line
-    progress = ProgressLog(specs, preset, log)
+    progress = ProgressLog(specs, preset, log, jobs)
     bars = preset.show_train_progress if show_progress is None else show_progress
     results: list[ExperimentRun | None] = [None] * len(specs)
     if jobs <= 1:
