@@ -6,18 +6,17 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import signal
 import struct
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 import torch
 from click.testing import CliRunner
+from polling import alive, children, reap, wait_for
 
 from disastervc.common.experiments.claims import format_interval
 from disastervc.common.experiments.plans import (
@@ -363,21 +362,6 @@ def test_parallel_jobs_draw_the_trajectory_pictures_and_print_progress_lines(tmp
     assert all((out / entry["path"]).is_file() for entry in drawn)
 
 
-def _children(pid: int) -> list[int]:
-    """The live child processes of ``pid`` (Linux /proc)."""
-    found = []
-    for task in Path(f"/proc/{pid}/task").glob("*/children"):
-        found += [int(child) for child in task.read_text().split()]
-    return found
-
-
-def _running(pid: int) -> bool:
-    try:
-        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, IndexError):
-        return False
-
-
 def test_sigterm_stops_parallel_jobs_within_seconds_and_ends_the_workers(tmp_path):
     # SIGTERM reaches only the parent (a `kill`, a scheduler's stop): it must not wait for the runs in
     # flight, nor start the queued ones, and no worker may go on training after it
@@ -389,29 +373,18 @@ def test_sigterm_stops_parallel_jobs_within_seconds_and_ends_the_workers(tmp_pat
                                stdin=subprocess.DEVNULL)
     workers: list[int] = []
     try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline and not (out / "runs").is_dir():  # a worker has started training
-            time.sleep(0.2)
-        assert (out / "runs").is_dir(), (tmp_path / "stderr.txt").read_text()[-3000:]
-        workers = _children(process.pid)
+        wait_for(lambda: (out / "runs").is_dir(), 180, "a worker to start training", interval_s=0.2)
+        workers = children(process.pid)
         assert len(workers) >= 2
         process.send_signal(signal.SIGTERM)
         assert process.wait(timeout=60) == 130
         text = (tmp_path / "stderr.txt").read_text()
         assert "interrupted: no report written" in text and "--resume" in text
         # the workers are ended before the parent exits; the resource tracker follows once its pipe closes
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and any(_running(pid) for pid in workers):
-            time.sleep(0.1)
-        assert not any(_running(pid) for pid in workers), "a worker outlived the interrupted plan"
+        wait_for(lambda: not any(alive(pid) for pid in workers), 10, "the workers to end", interval_s=0.1)
         assert not (out / "report.md").exists()
     finally:
-        if process.poll() is None:
-            process.kill()
-            process.wait(timeout=30)
-        for pid in workers:
-            if _running(pid):
-                os.kill(pid, signal.SIGKILL)
+        reap(process, workers)
         stderr.close()
 
 

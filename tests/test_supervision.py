@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 import pytest
+from polling import alive, reap
 
 from disastervc.common.cluster.config import ClusterConfig
 from disastervc.common.training.summary import TRANSPORT_KEYS
@@ -44,26 +45,6 @@ while not stop.wait(0.1):
 supervisor.stop(("actor", "replay"), timeout_s=5.0)
 print("stopped by", stop.signal_name, flush=True)
 """
-
-
-def alive(pid: int) -> bool:
-    """Running (a zombie waiting for a reaper counts as gone)."""
-    try:
-        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-    except (FileNotFoundError, ProcessLookupError, IndexError):
-        return False
-    return state != "Z"
-
-
-def reap(process: subprocess.Popen, pids: list[int]) -> None:
-    """Kill ``process`` if it still runs and wait for it, then kill the ``pids`` still alive (left over
-    only where a test failed)."""
-    if process.poll() is None:
-        process.kill()
-    process.communicate(timeout=30)
-    for pid in pids:
-        if alive(pid):
-            os.kill(pid, signal.SIGKILL)
 
 
 def wait_for(predicate, seconds: float) -> bool:
