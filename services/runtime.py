@@ -15,7 +15,6 @@ import logging
 import os
 import re
 import signal
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -149,8 +148,7 @@ def watch_coordinator(stop: StopSignal) -> bool:
         with contextlib.suppress(OSError):
             os.write(2, f"\nthe coordinator (pid {coordinator}) is gone: stopping; a process still running "
                         f"{ORPHAN_EXIT_S:g} s from now is ended\n".encode())
-        stream = sys.stderr if sys.stderr is not None else sys.__stderr__
-        faulthandler.dump_traceback_later(ORPHAN_EXIT_S, exit=True, file=stream)
+        faulthandler.dump_traceback_later(ORPHAN_EXIT_S, exit=True, file=2)  # fd 2: the service's log
 
     threading.Thread(target=watch, name="coordinator-watch", daemon=True).start()
     return True
