@@ -113,7 +113,8 @@ def test_a_service_whose_stop_hangs_is_ended_within_the_orphan_deadline(coordina
     for name in ("replay", "actor0"):
         text = (tmp_path / f"{name}.stdout").read_text()
         assert f"the coordinator (pid {process.pid}) is gone: stopping" in text
-        assert "Timeout (0:00:08)!" in text and "most recent call first" in text  # faulthandler's dump
+        timeout = f"Timeout (0:00:{ORPHAN_EXIT_S:02.0f})!"  # faulthandler's dump: its H:MM:SS, then the stacks
+        assert timeout in text and "most recent call first" in text
 
 
 def test_the_coordinator_watch_is_only_for_a_child_of_the_named_coordinator(monkeypatch):

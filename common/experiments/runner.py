@@ -174,7 +174,7 @@ class ProgressLog:
         if remaining <= 0:
             return 0.0
         work_s = remaining * self.done_s / self.done_cost  # worker-seconds, at the pace seen so far
-        in_flight_s = max(self.jobs * elapsed - self.done_s, 0.0) if self.jobs > 1 else 0.0
+        in_flight_s = max(self.jobs * elapsed - self.done_s, 0.0)  # the workers' time not in finished runs
         return max(work_s - in_flight_s, 0.0) / self.jobs
 
 
