@@ -3,7 +3,7 @@ PY ?= python3
 VENV ?= .venv
 BIN := $(VENV)/bin
 TORCH_VERSION ?= 2.13.0
-MAIN_STEPS ?= 100000
+MAIN_STEPS ?= 200000
 STAMP := $(VENV)/.installed
 
 RLLIB_VENV := bench/.venv-rllib
