@@ -4,6 +4,7 @@ moving is failed by the watchdog."""
 
 from __future__ import annotations
 
+import datetime
 import json
 import os
 import signal
@@ -113,7 +114,7 @@ def test_a_service_whose_stop_hangs_is_ended_within_the_orphan_deadline(coordina
     for name in ("replay", "actor0"):
         text = (tmp_path / f"{name}.stdout").read_text()
         assert f"the coordinator (pid {process.pid}) is gone: stopping" in text
-        timeout = f"Timeout (0:00:{ORPHAN_EXIT_S:02.0f})!"  # faulthandler's dump: its H:MM:SS, then the stacks
+        timeout = f"Timeout ({datetime.timedelta(seconds=ORPHAN_EXIT_S)})!"  # faulthandler's H:MM:SS, then the stacks
         assert timeout in text and "most recent call first" in text
 
 

@@ -224,7 +224,7 @@ CPU = Preset(
     description="2-core CPU: each experiment at most ~2 hours (estimated from measured step costs) on "
                 "city-earthquake or generated cities (T = 400), 50 evaluation episodes per mode",
     env_steps=250_000, eval_episodes=50, scene="city-earthquake", city=CityShape(),
-    poi_grid=(175, 325, 475), uv_grid=(2, 6, 10), snr_grid_db=(13.0, 15.0, 17.0),
+    poi_grid=(175, 325, 475), uv_grid=(6, 10), snr_grid_db=(13.0, 15.0, 17.0),
     heads_grid=(1, 4, 16), bk_grid=(1, 2, 3, 4), actors=2, show_train_progress=True, per_experiment=CPU_EXPERIMENTS,
 )
 """Per experiment (``CPU_EXPERIMENTS``, estimated with common/experiments/budget.py, runs one after another;
