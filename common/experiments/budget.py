@@ -3,9 +3,12 @@
 Nothing here is measured at run time. The per-env-step costs below were measured on 2026-12-15 (commit
 ``facc7cf``) with the serial trainer on this project's 2-core machine, otherwise idle: city-earthquake,
 T = 400, U = 2, two rollout workers of the preset's envs, the default ``ego`` network, two torch threads,
-the rate between a 2k- and a 10k-step run of each (``tools/step_costs.py`` repeats it). Two runs at
-once with one thread each (``--jobs 2``) made about 1.1 x the env steps of one run with two threads, so
-an estimate at ``--jobs 1`` is an upper bound for ``--jobs 2``. Assumptions on top, stated in every
+the rate between a 2k- and a 10k-step run of each (``tools/step_costs.py`` repeats it). Two short runs
+at once with one thread each (``--jobs 2``) made about 1.1 x the env steps of one run with two threads;
+the experiments since did not bear that out: at ``--jobs 2`` the full model trained at 115-125 env steps
+a second beside a baseline (main, snr, pois; the rate below is 364 for one run), and the experiments with
+baselines took 1.3-1.5 x their estimates (docs/results/README.md has each one's wall time), so an
+estimate here is not an upper bound for ``--jobs 2``. Assumptions on top, stated in every
 report: a run's training and evaluation cost grows in proportion to U / 2 (the simulator and the per-UV
 policy both scale with the UVs), drl-disastervc's training cost in proportion to b_K / 3 (each batch is
 trained on b_K times; the measurement is at b_K = 3), and a CPU shared with other work is slower.
