@@ -204,13 +204,14 @@ CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
     ("pois", (("env_steps", 350_000), ("poi_grid", (175, 325, 475)), ("budget_note",
         "3 values of P (175 to 475, the claims' P = 475 included) x 6 algorithms at 50 episodes per mode fit "
         "2 hours with 1 seed (intervals over episodes only) and 350k env steps per run."))),
-    ("uvs", (("env_steps", 150_000), ("uv_grid", (6, 10)), ("budget_note",
-        "cost grows with U (assumed in proportion to U / 2), so U in {6, 10} only, the two settings the claims "
-        "read, at 150k env steps per run and 1 seed (intervals over episodes only). U = 2 is left out: the "
-        "main comparison has it (on city-earthquake, 3 seeds at 250k), and on this sweep's generated city at "
-        "120k env steps no learned row had left random's neighbourhood (zeta 0.36-0.41 against random's 0.22; "
-        "an earlier, interrupted run), so a U = 2 point at this budget would only repeat that; 4 and 25 do "
-        "not fit."))),
+    ("uvs", (("env_steps", 90_000), ("uv_grid", (6, 10)), ("budget_note",
+        "cost grows with U, so U in {6, 10} only, the two settings the claims read, at 90k env steps per run and "
+        "1 seed (intervals over episodes only). 150k took 3.1 hours with --jobs 2 on idle cores (2026-12-20; "
+        "the full model at U = 10 alone 1.9 h), so 90k is what fits 2 hours. U = 2 is left out: the main "
+        "comparison has it (on city-earthquake, 3 seeds at 250k), and on this sweep's generated city at 120k "
+        "env steps no learned row had left random's neighbourhood (zeta 0.36-0.41 against random's 0.22; an "
+        "earlier, interrupted run), so a U = 2 point at this budget would only repeat that; 4 and 25 do not "
+        "fit."))),
     ("snr", (("env_steps", 350_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
         "3 values of snr0 (13, 15, 17 dB; the serviced radius follows) x 6 algorithms at 50 episodes per mode "
         "fit 2 hours with 1 seed (intervals over episodes only) and 350k env steps per run."))),
@@ -230,7 +231,7 @@ CPU = Preset(
 """Per experiment (``CPU_EXPERIMENTS``, estimated with common/experiments/budget.py, runs one after another;
 ``--dry-run`` prints each estimate): main 250k env steps x 3 seeds; ablation 240k x 3 seeds; heads-bk 6 cells
 of the cross through H = 4, b_K = 3, 350k x 1 seed; pois and snr 3 settings x 6 algorithms, 350k x 1 seed;
-uvs U in {6, 10}, 150k x 1 seed. Two rollout workers per training run, as every run of
+uvs U in {6, 10}, 90k x 1 seed. Two rollout workers per training run, as every run of
 docs/results/learning.md."""
 
 PAPER = Preset(
