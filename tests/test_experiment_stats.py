@@ -12,7 +12,13 @@ import pytest
 from click.testing import CliRunner
 
 from disastervc.common.evaluation import METRIC_NAMES
-from disastervc.common.experiments.budget import TWO_HOURS_S, estimate, run_cost_s
+from disastervc.common.experiments.budget import (
+    ABOUT_TWO_HOURS_S,
+    JOBS_2_OVER_ESTIMATE,
+    TWO_HOURS_S,
+    estimate,
+    run_cost_s,
+)
 from disastervc.common.experiments.claims import FAILS, HOLDS, UNRESOLVED, check_claims, single_outcome_rows
 from disastervc.common.experiments.plans import PLANS, RunSpec, expand_seeds, heads_bk_cells
 from disastervc.common.experiments.presets import CPU, EXPERIMENTS, PAPER, PRESETS, SMOKE
@@ -253,7 +259,12 @@ def test_cpu_preset_fits_two_hours_by_estimate(experiment, tmp_path):
     plan = PLANS[experiment](preset, tmp_path)
     budget = estimate(plan, preset)
     assert budget.total_s <= TWO_HOURS_S, budget.statement(preset)
+    # --jobs 2, as docs/results' experiments ran: the estimate times what such plans took over it
+    baselines = any(spec.learned and spec.algo != "drl-disastervc" for spec in plan)
+    assert budget.jobs_2_factor == JOBS_2_OVER_ESTIMATE["with baselines" if baselines else "drl-disastervc only"]
+    assert budget.jobs_2_s <= ABOUT_TWO_HOURS_S, budget.statement(preset)
     assert preset.budget_note and "h in all" in budget.statement(preset)
+    assert f"with --jobs 2 about {budget.jobs_2_s / 3600:.2f} h" in budget.statement(preset)
     assert budget.trainings == preset.seeds * sum(spec.learned for spec in plan)
     assert sum(run_cost_s(spec, preset) for spec in expand_seeds(plan, preset.seeds)) == pytest.approx(budget.total_s)
     if experiment in ("main", "ablation"):

@@ -7,8 +7,9 @@ the rate between a 2k- and a 10k-step run of each (``tools/step_costs.py`` repea
 at once with one thread each (``--jobs 2``) made about 1.1 x the env steps of one run with two threads;
 the experiments since did not bear that out: at ``--jobs 2`` the full model trained at 115-125 env steps
 a second beside a baseline (main, snr, pois; the rate below is 364 for one run), and the experiments with
-baselines took 1.3-1.5 x their estimates (docs/results/README.md has each one's wall time), so an
-estimate here is not an upper bound for ``--jobs 2``. Assumptions on top, stated in every
+baselines took up to 1.59 x their estimates (docs/results/README.md has each one's wall time). So the
+``--jobs 1`` estimate is not an upper bound for ``--jobs 2``; :data:`JOBS_2_OVER_ESTIMATE` holds what the
+experiments took over it, and the budget statement gives both. Assumptions on top, stated in every
 report: a run's training and evaluation cost grows in proportion to U / 2 (the simulator and the per-UV
 policy both scale with the UVs), drl-disastervc's training cost in proportion to b_K / 3 (each batch is
 trained on b_K times; the measurement is at b_K = 3), and a CPU shared with other work is slower.
@@ -36,6 +37,18 @@ SETUP_S = 2.0
 """Building the envs and the models of a training run."""
 TWO_HOURS_S = 7200.0
 """The issue's ceiling for one experiment at the ``cpu`` preset on 2 cores."""
+ABOUT_TWO_HOURS_S = 1.05 * TWO_HOURS_S
+"""The issue's "at most ~2 hours" for the ``--jobs 2`` expectation: 2 h and 5%, the 2.06 h that the
+ablation (240k env steps) took with 40 of its minutes on shared cores."""
+JOBS_2_OVER_ESTIMATE = {"drl-disastervc only": 1.13, "with baselines": 1.59}
+"""Wall time at ``--jobs 2`` over the ``--jobs 1`` estimate, the largest seen in each kind of plan at the
+``cpu`` preset (docs/results/README.md): heads-bk 0.98 (idle cores) and ablation 1.13 (40 min shared),
+whose runs are all drl-disastervc; main 1.49, snr 1.32, pois 1.52 (each partly on shared cores) and uvs at
+150k env steps 1.59 (idle), whose runs pair the full model with the baselines. One run of drl-disastervc
+beside a baseline took 3.1-3.2 x its own ``--jobs 1`` estimate (pois at U = 2, uvs at U = 10), beside
+another drl-disastervc run about 2 x: the baselines slow it down more than a second full model does.
+At U = 10 a single run with two threads (``--jobs 1``) made 34 env steps a second between its 1k-th and
+4k-th (2026-12-23), against the 73 that U / 2 assumes, so ``--jobs 1`` is no faster there."""
 
 
 def _uv_factor(spec: RunSpec) -> float:
@@ -79,10 +92,19 @@ class BudgetEstimate:
     """Evaluations of ``eval_episodes`` episodes each (learned: one per mode and seed; planners: one)."""
     training_s: float
     evaluation_s: float
+    jobs_2_factor: float = JOBS_2_OVER_ESTIMATE["with baselines"]
+    """What ``--jobs 2`` took over this kind of plan's estimate (:data:`JOBS_2_OVER_ESTIMATE`)."""
 
     @property
     def total_s(self) -> float:
+        """The ``--jobs 1`` estimate from the per-step costs."""
         return self.training_s + self.evaluation_s
+
+    @property
+    def jobs_2_s(self) -> float:
+        """What ``--jobs 2`` (how docs/results' experiments ran) is expected to take: the largest ratio of
+        wall time to estimate seen in this kind of plan, times the estimate."""
+        return self.total_s * self.jobs_2_factor
 
     def statement(self, preset: Preset) -> str:
         """One sentence for the report: what was spent and what it is estimated to cost."""
@@ -90,7 +112,9 @@ class BudgetEstimate:
                 f"learned row) and {self.evaluations} evaluation(s) of {preset.eval_episodes} episodes: estimated "
                 f"{_hours(self.training_s)} of training and {_hours(self.evaluation_s)} of evaluation, "
                 f"{_hours(self.total_s)} in all on 2 idle cores with --jobs 1 (an estimate from per-step costs "
-                "measured once, see common/experiments/budget.py, not a measurement of this run)")
+                "measured once, see common/experiments/budget.py, not a measurement of this run); with --jobs 2 "
+                f"about {_hours(self.jobs_2_s)} (such plans took up to {self.jobs_2_factor:.2f}x their estimate "
+                "there)")
 
 
 def _hours(seconds: float) -> str:
@@ -101,6 +125,9 @@ def estimate(specs: Iterable[RunSpec], preset: Preset) -> BudgetEstimate:
     """The cost of ``specs`` (a plan, one spec per (setting, algorithm)) at ``preset``'s seeds and modes."""
     trainings = evaluations = 0
     training = evaluation = 0.0
+    specs = list(specs)
+    baselines = any(spec.learned and spec.algo != "drl-disastervc" for spec in specs)
+    factor = JOBS_2_OVER_ESTIMATE["with baselines" if baselines else "drl-disastervc only"]
     for spec in specs:
         if spec.learned:
             trainings += preset.seeds
@@ -110,4 +137,5 @@ def estimate(specs: Iterable[RunSpec], preset: Preset) -> BudgetEstimate:
         else:
             evaluations += 1
             evaluation += evaluation_s(spec, preset)
-    return BudgetEstimate(trainings=trainings, evaluations=evaluations, training_s=training, evaluation_s=evaluation)
+    return BudgetEstimate(trainings=trainings, evaluations=evaluations, training_s=training, evaluation_s=evaluation,
+                          jobs_2_factor=factor)

@@ -3,10 +3,11 @@
 * ``smoke`` — every experiment finishes in a minute or a few on a 2-core CPU (CI runs them all).
   Tiny scenes, 20-slot episodes, a few hundred env steps, narrow networks, two seeds. The numbers
   only show that the pipeline works; nothing has learned anything.
-* ``cpu`` — fits a 2-core machine: each experiment at most ~2 hours (an estimate from measured
-  per-step costs, see :data:`CPU_EXPERIMENTS` and :mod:`~disastervc.common.experiments.budget`), with 3
-  training seeds for the main comparison and the ablation and 50 evaluation episodes per mode (the uvs
-  sweep: 10), grids reduced where the budget forces it (each report says which and why).
+* ``cpu`` — fits a 2-core machine: each experiment at most ~2 hours with ``--jobs 2`` (an estimate from
+  measured per-step costs and from what the experiments took over it, see :data:`CPU_EXPERIMENTS` and
+  :mod:`~disastervc.common.experiments.budget`), with 3 training seeds for the main comparison and the
+  ablation and 50 evaluation episodes per mode, grids reduced where the budget forces it (each report
+  says which and why).
 * ``paper`` — the paper's scale (section 6: P/U/snr0 grids, T = 400, 50 evaluation episodes, the
   full 5 x 4 grid of Table 2, 16 actors, 3 seeds). Meant for a machine with a GPU and many cores.
 """
@@ -201,9 +202,11 @@ CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
         "grid: the cross through the paper's best cell, H in {1, 4, 16} at b_K = 3 and b_K in {1, 2, 3, 4} at "
         "H = 4 (6 cells, the ones the claims \"H = 4 best\" and \"xi peaks at b_K = 3\" read), 1 seed each "
         "(intervals over episodes only), 350k env steps per cell."))),
-    ("pois", (("env_steps", 350_000), ("poi_grid", (175, 325, 475)), ("budget_note",
-        "3 values of P (175 to 475, the claims' P = 475 included) x 6 algorithms at 50 episodes per mode fit "
-        "2 hours with 1 seed (intervals over episodes only) and 350k env steps per run."))),
+    ("pois", (("env_steps", 260_000), ("poi_grid", (175, 325, 475)), ("budget_note",
+        "3 values of P (175 to 475, the claims' P = 475 included) x 6 algorithms at 50 episodes per mode, 1 seed "
+        "(intervals over episodes only), 260k env steps per run: docs/results' pois-cpu was made at 350k and took "
+        "2.47 h with --jobs 2, 40 min of it on shared cores, so the preset was cut to what fits 2 hours by "
+        "what such plans took over their estimates."))),
     ("uvs", (("env_steps", 90_000), ("uv_grid", (6, 10)), ("budget_note",
         "cost grows with U, so U in {6, 10} only, the two settings the claims read, at 90k env steps per run and "
         "1 seed (intervals over episodes only). 150k took 3.1 hours with --jobs 2 on idle cores (2026-12-20; "
@@ -212,13 +215,16 @@ CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
         "env steps no learned row had left random's neighbourhood (zeta 0.36-0.41 against random's 0.22; an "
         "earlier, interrupted run), so a U = 2 point at this budget would only repeat that; 4 and 25 do not "
         "fit."))),
-    ("snr", (("env_steps", 350_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
-        "3 values of snr0 (13, 15, 17 dB; the serviced radius follows) x 6 algorithms at 50 episodes per mode "
-        "fit 2 hours with 1 seed (intervals over episodes only) and 350k env steps per run."))),
+    ("snr", (("env_steps", 260_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
+        "3 values of snr0 (13, 15, 17 dB; the serviced radius follows) x 6 algorithms at 50 episodes per mode, "
+        "1 seed (intervals over episodes only), 260k env steps per run: docs/results' snr-cpu was made at 350k "
+        "and took 2.15 h with --jobs 2, 50 min of it on shared cores, so the preset was cut to what fits 2 hours "
+        "by what such plans took over their estimates."))),
 )
 """The ``cpu`` preset's budget per experiment, sized with :mod:`~disastervc.common.experiments.budget`'s
-per-step costs (measured on 2 idle cores, the default ``ego`` network) to at most ~2 hours each.
-``tests/test_experiments.py`` recomputes every estimate and holds it under 2 hours."""
+per-step costs (measured on 2 idle cores, the default ``ego`` network) and what ``--jobs 2`` took over them
+to at most ~2 hours each. ``tests/test_experiment_stats.py`` recomputes every estimate and holds it under
+2 hours (``--jobs 1``) and about 2 hours (``--jobs 2``)."""
 
 CPU = Preset(
     name="cpu",
@@ -230,7 +236,7 @@ CPU = Preset(
 )
 """Per experiment (``CPU_EXPERIMENTS``, estimated with common/experiments/budget.py, runs one after another;
 ``--dry-run`` prints each estimate): main 250k env steps x 3 seeds; ablation 240k x 3 seeds; heads-bk 6 cells
-of the cross through H = 4, b_K = 3, 350k x 1 seed; pois and snr 3 settings x 6 algorithms, 350k x 1 seed;
+of the cross through H = 4, b_K = 3, 350k x 1 seed; pois and snr 3 settings x 6 algorithms, 260k x 1 seed;
 uvs U in {6, 10}, 90k x 1 seed. Two rollout workers per training run, as every run of
 docs/results/learning.md."""
 
