@@ -7,6 +7,7 @@ from __future__ import annotations
 import json
 import math
 import re
+import shutil
 import signal
 import struct
 import subprocess
@@ -335,6 +336,8 @@ def test_smoke_preset_end_to_end(experiment, tmp_path):
     wrong = CliRunner().invoke(main, [other, "--report-only", "--out", str(out)])
     assert wrong.exit_code == 2 and f"holds the {experiment!r} experiment" in wrong.output
     assert not (out / "report.md").exists()  # refused before writing anything
+    if experiment in ("pois", "uvs"):  # a fresh clone has no generated cities (not committed): written again
+        shutil.rmtree(out / "scenes")
     again = CliRunner().invoke(main, [experiment, "--report-only", "--out", str(out)])
     assert again.exit_code == 0, again.output
     assert (out / "report.md").read_text() == report

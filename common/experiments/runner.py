@@ -14,6 +14,7 @@ ends the workers' runs in flight, so the command stops within seconds.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import multiprocessing
 import os
@@ -351,8 +352,22 @@ def rewrite_report(out: Path, experiment: str) -> ExperimentResult:
     result = load_results(path)
     if result.experiment != experiment:
         raise ValueError(f"it holds the {result.experiment!r} experiment, not {experiment!r}")
-    write_results(result, out)
+    write_results(_with_generated_scenes(result, out), out)
     return result
+
+
+def _with_generated_scenes(result: ExperimentResult, out: Path) -> ExperimentResult:
+    """``result`` with its runs pointed at scenes that exist: the sweeps' generated cities are not committed,
+    so where a run's scene file is missing (a fresh clone, another working folder) the plan writes them to
+    ``out/scenes`` again from the preset's seeds, the same cities, and the runs read them from there."""
+    missing = {run.spec.scene for run in result.runs
+               if run.spec.scene.endswith(".json") and not Path(run.spec.scene).is_file()}
+    if not missing:
+        return result
+    written = {Path(spec.scene).name: spec.scene for spec in PLANS[result.experiment](result.preset, out)}
+    runs = [dataclasses.replace(run, spec=dataclasses.replace(run.spec, scene=written[Path(run.spec.scene).name]))
+            if run.spec.scene in missing and Path(run.spec.scene).name in written else run for run in result.runs]
+    return dataclasses.replace(result, runs=runs)
 
 
 __all__ = ["CURVE_METRICS", "Evaluation", "ExperimentResult", "ExperimentRun", "ResultsSchemaError", "describe_plan",
