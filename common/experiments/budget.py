@@ -40,15 +40,16 @@ TWO_HOURS_S = 7200.0
 ABOUT_TWO_HOURS_S = 1.05 * TWO_HOURS_S
 """The issue's "at most ~2 hours" for the ``--jobs 2`` expectation: 2 h and 5%, the 2.06 h that the
 ablation (240k env steps) took with 40 of its minutes on shared cores."""
-JOBS_2_OVER_ESTIMATE = {"drl-disastervc only": 1.13, "with baselines": 1.59}
+JOBS_2_OVER_ESTIMATE = {"drl-disastervc only": 1.13, "with baselines": 1.63}
 """Wall time at ``--jobs 2`` over the ``--jobs 1`` estimate, the largest seen in each kind of plan at the
 ``cpu`` preset (docs/results/README.md): heads-bk 0.98 (idle cores) and ablation 1.13 (40 min shared),
-whose runs are all drl-disastervc; main 1.49, snr 1.32, pois 1.52 (each partly on shared cores) and uvs at
-150k env steps about 1.59 (idle; 2026-12-20: nine of its twelve runs had
-finished on that course, the tenth was half done, when the machine was lost), whose runs pair the full
-model with the baselines. One run of drl-disastervc
-beside a baseline took 3.1-3.2 x its own ``--jobs 1`` estimate (pois at U = 2, uvs at U = 10), beside
-another drl-disastervc run about 2 x: the baselines slow it down more than a second full model does.
+whose runs are all drl-disastervc; main 1.49, snr 1.32, pois 1.52 (each partly on shared cores), uvs at
+150k env steps about 1.59 (idle; 2026-12-20: nine of its twelve runs had finished on that course, the tenth
+was half done, when the machine was lost) and uvs at 90k 1.63 (2026-12-23, 2.02 h; a nice'd install for 30
+minutes and a test suite for the last 13 beside it), whose runs pair the full model with the baselines.
+One run of drl-disastervc beside a baseline took 3.1-3.3 x its own ``--jobs 1`` estimate (pois at U = 2,
+uvs at U = 10), beside another drl-disastervc run about 2 x: the baselines slow it down more than a second
+full model does.
 At U = 10 a single run with two threads (``--jobs 1``) made 34 env steps a second between its 1k-th and
 4k-th (2026-12-23), against the 73 that U / 2 assumes, so ``--jobs 1`` is no faster there."""
 

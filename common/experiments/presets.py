@@ -209,10 +209,10 @@ CPU_EXPERIMENTS: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...] = (
         "what such plans took over their estimates."))),
     ("uvs", (("env_steps", 90_000), ("uv_grid", (6, 10)), ("budget_note",
         "cost grows with U, so U in {6, 10} only, the two settings the claims read, at 90k env steps per run and "
-        "1 seed (intervals over episodes only). 150k took 3.1 hours with --jobs 2 on idle cores (2026-12-20; "
-        "the full model at U = 10 alone 1.9 h), so 90k is what fits 2 hours. U = 2 is left out: the main "
-        "comparison has it (on city-earthquake, 3 seeds at 250k), and on this sweep's generated city at 120k "
-        "env steps no learned row had left random's neighbourhood (zeta 0.36-0.41 against random's 0.22; an "
+        "1 seed (intervals over episodes only). 150k was on course for 3.1 hours with --jobs 2 on idle cores "
+        "(2026-12-20; the full model at U = 10 alone took 1.9 h), so 90k is what fits 2 hours. U = 2 is left out: "
+        "the main comparison has it (on city-earthquake, 3 seeds at 250k), and on this sweep's generated city at "
+        "120k env steps no learned row had left random's neighbourhood (zeta 0.36-0.41 against random's 0.22; an "
         "earlier, interrupted run), so a U = 2 point at this budget would only repeat that; 4 and 25 do not "
         "fit."))),
     ("snr", (("env_steps", 260_000), ("snr_grid_db", (13.0, 15.0, 17.0)), ("budget_note",
