@@ -38,7 +38,7 @@ SETUP_S = 2.0
 TWO_HOURS_S = 7200.0
 """The issue's ceiling for one experiment at the ``cpu`` preset on 2 cores."""
 ABOUT_TWO_HOURS_S = 1.05 * TWO_HOURS_S
-"""The issue's "at most ~2 hours" for the ``--jobs 2`` expectation: 2 h and 5%, the 2.06 h that the
+"""The ``cpu`` preset's "at most ~2 hours" for the ``--jobs 2`` expectation: 2 h and 5%, the 2.06 h that the
 ablation (240k env steps) took with 40 of its minutes on shared cores."""
 JOBS_2_OVER_ESTIMATE = {"drl-disastervc only": 1.13, "with baselines": 1.63}
 """Wall time at ``--jobs 2`` over the ``--jobs 1`` estimate, the largest seen in each kind of plan at the
