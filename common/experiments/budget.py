@@ -7,7 +7,7 @@ the rate between a 2k- and a 10k-step run of each (``tools/step_costs.py`` repea
 at once with one thread each (``--jobs 2``) made about 1.1 x the env steps of one run with two threads;
 the experiments since did not bear that out: at ``--jobs 2`` the full model trained at 115-125 env steps
 a second beside a baseline (main, snr, pois; the rate below is 364 for one run), and the experiments with
-baselines took up to 1.59 x their estimates (docs/results/README.md has each one's wall time). So the
+baselines took up to 1.63 x their estimates (docs/results/README.md has each one's wall time). So the
 ``--jobs 1`` estimate is not an upper bound for ``--jobs 2``; :data:`JOBS_2_OVER_ESTIMATE` holds what the
 experiments took over it, and the budget statement gives both. Assumptions on top, stated in every
 report: a run's training and evaluation cost grows in proportion to U / 2 (the simulator and the per-UV
@@ -116,8 +116,8 @@ class BudgetEstimate:
                 f"{_hours(self.training_s)} of training and {_hours(self.evaluation_s)} of evaluation, "
                 f"{_hours(self.total_s)} in all on 2 idle cores with --jobs 1 (an estimate from per-step costs "
                 "measured once, see common/experiments/budget.py, not a measurement of this run); with --jobs 2 "
-                f"about {_hours(self.jobs_2_s)} (such plans took up to {self.jobs_2_factor:.2f}x their estimate "
-                "there)")
+                f"about {_hours(self.jobs_2_s)} (plans of this kind took up to {self.jobs_2_factor:.2f}x their "
+                "estimate with --jobs 2 on these 2 cores)")
 
 
 def _hours(seconds: float) -> str:
