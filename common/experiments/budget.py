@@ -47,9 +47,9 @@ whose runs are all drl-disastervc; main 1.49, snr 1.32, pois 1.52 (each partly o
 150k env steps about 1.59 (idle; 2026-12-20: nine of its twelve runs had finished on that course, the tenth
 was half done, when the machine was lost) and uvs at 90k 1.63 (2026-12-23, 2.02 h; a nice'd install for 30
 minutes and a test suite for the last 13 beside it), whose runs pair the full model with the baselines.
-One run of drl-disastervc beside a baseline took 3.1-3.3 x its own ``--jobs 1`` estimate (pois at U = 2,
-uvs at U = 10), beside another drl-disastervc run about 2 x: the baselines slow it down more than a second
-full model does.
+One run of drl-disastervc beside a baseline took 2.4-3.2 x its own ``--jobs 1`` estimate (pois at U = 2,
+uvs at U = 6 and 10), beside another drl-disastervc run 1.5-1.8 x (heads-bk): the baselines slow it down
+more than a second full model does.
 At U = 10 a single run with two threads (``--jobs 1``) made 34 env steps a second between its 1k-th and
 4k-th (2026-12-23), against the 73 that U / 2 assumes, so ``--jobs 1`` is no faster there."""
 
@@ -95,7 +95,7 @@ class BudgetEstimate:
     """Evaluations of ``eval_episodes`` episodes each (learned: one per mode and seed; planners: one)."""
     training_s: float
     evaluation_s: float
-    jobs_2_factor: float = JOBS_2_OVER_ESTIMATE["with baselines"]
+    jobs_2_factor: float
     """What ``--jobs 2`` took over this kind of plan's estimate (:data:`JOBS_2_OVER_ESTIMATE`)."""
 
     @property

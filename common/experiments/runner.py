@@ -352,7 +352,8 @@ def rewrite_report(out: Path, experiment: str) -> ExperimentResult:
     result = load_results(path)
     if result.experiment != experiment:
         raise ValueError(f"it holds the {result.experiment!r} experiment, not {experiment!r}")
-    write_results(_with_generated_scenes(result, out), out)
+    result = _with_generated_scenes(result, out)
+    write_results(result, out)
     return result
 
 
